@@ -1,0 +1,1 @@
+"""Benchmarks run on demand: the paper's evaluation and speed measurements."""

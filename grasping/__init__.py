@@ -1,0 +1,1 @@
+"""Object extraction, conditional part queries and grasp ranking on trained ``lerftogo`` models."""

@@ -1,0 +1,1 @@
+"""The ``lerftogo`` nerfstudio method: Nerfacto-derived geometry plus a LERF language field."""

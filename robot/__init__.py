@@ -1,0 +1,1 @@
+"""Capture, planning and execution: a real UR5 through ur_rtde and a simulated one."""
