@@ -54,8 +54,9 @@ class BlurFilterConfig:
     _target: type = field(default_factory=lambda: BlurFilter)
     min_variance: Optional[float] = None
     """Absolute threshold (0–255 intensity units). If None, use ``relative_threshold``."""
-    relative_threshold: float = 0.5
-    """Reject frames sharper than nothing but below this fraction of the capture's median score."""
+    relative_threshold: float = 0.35
+    """Reject frames scoring below this fraction of the capture's median. On the simulated scenes sharp
+    frames score >= 0.42 x median and shaken ones <= 0.28 x median, hence 0.35."""
     enabled: bool = True
 
     def setup(self) -> "BlurFilter":

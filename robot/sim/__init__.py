@@ -1,0 +1,1 @@
+"""The simulated robot: procedural tabletop scenes rendered on the CPU, grasps executed in MuJoCo."""
