@@ -25,7 +25,7 @@ def main(config: SimCaptureConfig) -> int:
         f"[bold green]wrote[/bold green] {result.output} — {result.num_kept} of {result.num_rendered} frames, "
         f"{config.width}x{config.height}, in {result.seconds:.1f} s"
     )
-    CONSOLE.print(f"train it: ns-train lerftogo --data {result.output}")
+    CONSOLE.print(f"train it: ns-train lerftogo-cpu --data {result.output}")
     return 0
 
 

@@ -1,0 +1,125 @@
+"""``ns-train lerftogo`` and ``ns-train lerftogo-cpu``: method specifications for nerfstudio's entry points.
+
+Built from nerfstudio's component configs directly: importing ``nerfstudio.configs.method_configs``
+from a plugin is circular (it discovers plugins) and costs seconds.
+
+* ``lerftogo`` — the paper's settings (GPU): 2k steps, 4096 rays per batch, staged depth regularization
+  (settle 500, ramp 1500), ZoeDepth prior.
+* ``lerftogo-cpu`` — sized for a laptop CPU and the simulated captures: a few hundred steps on small
+  batches and grids, the schedule compressed to match, no camera-pose optimization (simulated poses
+  are exact: pass ``--pipeline.model.camera-optimizer.mode SO3xR3`` for a real capture) and the
+  ``oracle-depth`` prior, which needs the depth files that ``lerftogo-sim-capture`` writes (use
+  ``--pipeline.datamanager.mono-depth.extractor`` to change it).
+"""
+
+from __future__ import annotations
+
+from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
+from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
+from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
+from nerfstudio.plugins.types import MethodSpecification
+
+from lerftogo_method.checkpoint_compat import register_checkpoint_safe_globals
+from lerftogo_method.datamanager import LerfTogoDataManagerConfig
+from lerftogo_method.lerftogo_model import LerfTogoModelConfig
+from lerftogo_method.mono_depth import MonoDepthConfig
+from lerftogo_method.schedule import StagedScheduleConfig
+from lerftogo_method.depth_ranking import DepthRankingPixelSamplerConfig
+
+register_checkpoint_safe_globals()
+
+
+def _optimizers(max_steps: int) -> dict:
+    return {
+        "proposal_networks": {
+            "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max(max_steps, 1) * 10),
+        },
+        "fields": {
+            "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max(max_steps, 1) * 10),
+        },
+        "camera_opt": {
+            "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max_steps),
+        },
+    }
+
+
+def lerftogo_paper_config() -> TrainerConfig:
+    steps = 2000
+    return TrainerConfig(
+        method_name="lerftogo",
+        steps_per_eval_batch=500,
+        steps_per_save=1000,
+        max_num_iterations=steps,
+        mixed_precision=True,
+        pipeline=VanillaPipelineConfig(
+            datamanager=LerfTogoDataManagerConfig(train_num_rays_per_batch=4096, eval_num_rays_per_batch=4096),
+            model=LerfTogoModelConfig(
+                eval_num_rays_per_chunk=1 << 15,
+                average_init_density=0.01,
+                camera_optimizer=CameraOptimizerConfig(mode="SO3xR3"),
+            ),
+        ),
+        optimizers=_optimizers(steps),
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
+        vis="viewer",
+    )
+
+
+def lerftogo_cpu_config() -> TrainerConfig:
+    steps = 600
+    return TrainerConfig(
+        method_name="lerftogo-cpu",
+        steps_per_eval_batch=200,
+        steps_per_eval_image=600,
+        steps_per_eval_all_images=100000,
+        steps_per_save=300,
+        max_num_iterations=steps,
+        mixed_precision=False,
+        machine=MachineConfig(device_type="cpu"),
+        pipeline=VanillaPipelineConfig(
+            datamanager=LerfTogoDataManagerConfig(
+                train_num_rays_per_batch=1024,
+                eval_num_rays_per_batch=1024,
+                pixel_sampler=DepthRankingPixelSamplerConfig(),
+                mono_depth=MonoDepthConfig(extractor="oracle-depth"),
+            ),
+            model=LerfTogoModelConfig(
+                eval_num_rays_per_chunk=1 << 12,
+                average_init_density=0.01,
+                large_heads=False,
+                num_levels=12,
+                max_res=512,
+                log2_hashmap_size=16,
+                num_proposal_samples_per_ray=(96, 48),
+                num_nerf_samples_per_ray=32,
+                proposal_net_args_list=[
+                    {"hidden_dim": 16, "log2_hashmap_size": 15, "num_levels": 5, "max_res": 128, "use_linear": False},
+                    {"hidden_dim": 16, "log2_hashmap_size": 15, "num_levels": 5, "max_res": 256, "use_linear": False},
+                ],
+                proposal_warmup=600,
+                schedule=StagedScheduleConfig(settle_steps=100, ramp_steps=250),
+                # Simulated poses are exact; for a real capture turn this back on (SO3xR3).
+                camera_optimizer=CameraOptimizerConfig(mode="off"),
+            ),
+        ),
+        optimizers=_optimizers(steps),
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 12),
+        vis="viewer",
+    )
+
+
+lerftogo = MethodSpecification(
+    config=lerftogo_paper_config(),
+    description="LERF-TOGO geometry: Nerfacto + pure-torch hash grids, staged depth ranking, gradient scaling (paper settings).",
+)
+
+lerftogo_cpu = MethodSpecification(
+    config=lerftogo_cpu_config(),
+    description="LERF-TOGO sized for a CPU and simulated captures (a few minutes; oracle depth prior).",
+)

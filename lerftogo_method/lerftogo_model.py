@@ -1,0 +1,178 @@
+"""The ``lerftogo`` model: Nerfacto with our hash encoding, depth-ranking regularization on a staged
+schedule, and metric near-camera gradient scaling (paper: Appendix A, "NeRF Regularization").
+
+What differs from Nerfacto, and why:
+
+* every hash grid (the field's and the proposal networks') is :class:`lerftogo_method.hash_encoding.HashEncoding`,
+  a pure-torch grid with a sparse-friendly backward, so no tiny-cuda-nn is needed and the CPU is usable;
+* optional wider density/colour/transient heads (``large_heads``), which the paper found converge faster
+  and cope better with specularities and robot shadows;
+* the SparseNeRF local depth-ranking loss against a monocular depth prior, off while poses settle and
+  then ramped in (:class:`lerftogo_method.schedule.StagedScheduleConfig`);
+* gradient scaling by squared camera distance with a *metric* reference distance;
+* LPIPS is never downloaded (:mod:`lerftogo_method.lazy_lpips`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Literal, Type
+
+import torch
+from nerfstudio.cameras.rays import RayBundle
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
+from nerfstudio.field_components.encodings import HashEncoding as NerfstudioHashEncoding
+from nerfstudio.field_components.field_heads import FieldHeadNames
+from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
+from torch import Tensor, nn
+
+from lerftogo_method.dataparser import SCENE_UNITS_PER_METRE
+from lerftogo_method.depth_ranking import depth_ranking_loss
+from lerftogo_method.gradient_scaling import scale_gradients_by_distance
+from lerftogo_method.hash_encoding import HashEncoding
+from lerftogo_method.lazy_lpips import lpips_without_download
+from lerftogo_method.schedule import StagedScheduleConfig
+
+LARGE_HEAD_WIDTH = 128
+
+
+def replace_hash_encodings(module: nn.Module) -> int:
+    """Swap every nerfstudio ``HashEncoding`` below ``module`` for ours with the same grid; returns how many.
+
+    A grid referenced from two places (nerfstudio keeps ``encoding`` and ``mlp_base[0]``) stays one object.
+    """
+    replacements: Dict[int, HashEncoding] = {}
+    for parent in list(module.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, NerfstudioHashEncoding):
+                if id(child) not in replacements:
+                    max_res = int(round(child.min_res * float(child.growth_factor) ** (child.num_levels - 1)))
+                    replacements[id(child)] = HashEncoding(
+                        num_levels=child.num_levels, min_res=child.min_res, max_res=max_res,
+                        log2_hashmap_size=child.log2_hashmap_size, features_per_level=child.features_per_level,
+                        hash_init_scale=child.hash_init_scale,
+                    )
+                setattr(parent, name, replacements[id(child)])
+    return len(replacements)
+
+
+@dataclass
+class LerfTogoModelConfig(NerfactoModelConfig):
+    _target: Type = field(default_factory=lambda: LerfTogoModel)
+    implementation: Literal["tcnn", "torch"] = "torch"
+    """Kept for nerfstudio compatibility; every hash grid is replaced by our pure-torch one regardless."""
+    large_heads: bool = True
+    """Widen the density, colour and transient MLPs to 128 (Nerfacto: 64), as the paper does."""
+    schedule: StagedScheduleConfig = field(default_factory=StagedScheduleConfig)
+    depth_ranking_mult: float = 0.2
+    """Full weight of the depth-ranking loss (reached at the end of the schedule's ramp)."""
+    depth_ranking_margin: float = 1e-4
+    """Metres by which the farther pixel of a pair must render farther."""
+    depth_ranking_min_mono_gap: float = 0.0
+    """Ignore pairs whose monocular depths differ by less than this (in the prior's own units)."""
+    use_metric_gradient_scaling: bool = True
+    """Scale density/colour gradients by min(1, (d / d0)^2), d = distance to the camera."""
+    gradient_scaling_distance: float = 0.15
+    """d0 in metres: samples closer than this to a camera get damped gradients."""
+
+
+class LerfTogoModel(NerfactoModel):
+    config: LerfTogoModelConfig
+
+    def populate_modules(self) -> None:
+        cfg = self.config
+        cfg.implementation = "torch"  # nerfstudio's torch grids are built, then replaced below
+        if cfg.large_heads:
+            cfg.hidden_dim = max(cfg.hidden_dim, LARGE_HEAD_WIDTH)
+            cfg.hidden_dim_color = max(cfg.hidden_dim_color, LARGE_HEAD_WIDTH)
+            cfg.hidden_dim_transient = max(cfg.hidden_dim_transient, LARGE_HEAD_WIDTH)
+        with lpips_without_download():
+            super().populate_modules()
+        replace_hash_encodings(self)
+        metadata = self.kwargs.get("metadata") or {}
+        self.scene_units_per_metre = float(metadata.get(SCENE_UNITS_PER_METRE, 1.0))
+        self.step = 0
+
+    # -- schedule -------------------------------------------------------------------------
+    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        callbacks = super().get_training_callbacks(training_callback_attributes)
+
+        def track_step(step: int) -> None:
+            self.step = step
+
+        callbacks.append(TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], track_step, update_every_num_iters=1))
+        return callbacks
+
+    def depth_ranking_weight(self, step: int) -> float:
+        return self.config.depth_ranking_mult * self.config.schedule.depth_weight(step)
+
+    # -- forward --------------------------------------------------------------------------
+    def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor]:
+        if self.training:
+            self.camera_optimizer.apply_to_raybundle(ray_bundle)
+        ray_samples, weights_list, ray_samples_list = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
+        field_outputs = self.field.forward(ray_samples, compute_normals=self.config.predict_normals)
+        if self.config.use_metric_gradient_scaling:
+            d0 = self.config.gradient_scaling_distance * self.scene_units_per_metre
+            field_outputs = scale_gradients_by_distance(field_outputs, ray_samples, d0)
+        elif self.config.use_gradient_scaling:
+            from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
+
+            field_outputs = scale_gradients_by_distance_squared(field_outputs, ray_samples)
+        weights = ray_samples.get_weights(field_outputs[FieldHeadNames.DENSITY])
+        weights_list.append(weights)
+        ray_samples_list.append(ray_samples)
+
+        outputs: Dict[str, Tensor] = {
+            "rgb": self.renderer_rgb(rgb=field_outputs[FieldHeadNames.RGB], weights=weights),
+            "accumulation": self.renderer_accumulation(weights=weights),
+            "expected_depth": self.renderer_expected_depth(weights=weights, ray_samples=ray_samples),
+        }
+        with torch.no_grad():
+            outputs["depth"] = self.renderer_depth(weights=weights, ray_samples=ray_samples)
+        if self.config.predict_normals:
+            from nerfstudio.model_components.losses import orientation_loss, pred_normal_loss
+
+            normals = self.renderer_normals(normals=field_outputs[FieldHeadNames.NORMALS], weights=weights)
+            pred_normals = self.renderer_normals(field_outputs[FieldHeadNames.PRED_NORMALS], weights=weights)
+            outputs["normals"] = self.normals_shader(normals)
+            outputs["pred_normals"] = self.normals_shader(pred_normals)
+            if self.training:
+                outputs["rendered_orientation_loss"] = orientation_loss(
+                    weights.detach(), field_outputs[FieldHeadNames.NORMALS], ray_bundle.directions
+                )
+                outputs["rendered_pred_normal_loss"] = pred_normal_loss(
+                    weights.detach(), field_outputs[FieldHeadNames.NORMALS].detach(), field_outputs[FieldHeadNames.PRED_NORMALS]
+                )
+        if self.training:
+            outputs["weights_list"] = weights_list  # type: ignore[assignment]
+            outputs["ray_samples_list"] = ray_samples_list  # type: ignore[assignment]
+            if ray_bundle.metadata is not None and "directions_norm" in ray_bundle.metadata:
+                outputs["directions_norm"] = ray_bundle.metadata["directions_norm"]
+        for i in range(self.config.num_proposal_iterations):
+            outputs[f"prop_depth_{i}"] = self.renderer_depth(weights=weights_list[i], ray_samples=ray_samples_list[i])
+        return outputs
+
+    # -- losses ---------------------------------------------------------------------------
+    def _ranking_loss(self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]) -> Tensor:
+        depth = outputs["expected_depth"][..., 0]
+        if "directions_norm" in outputs:
+            depth = depth / outputs["directions_norm"][..., 0]  # distance along the ray -> z-depth, like the prior
+        mono = batch["mono_depth"].to(depth.device)[..., 0]
+        pairs = batch["depth_ranking_pairs"].to(depth.device)
+        return depth_ranking_loss(depth, mono, pairs, margin=self.config.depth_ranking_margin * self.scene_units_per_metre,
+                                  min_mono_gap=self.config.depth_ranking_min_mono_gap)
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
+        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if self.training and "mono_depth" in batch and "depth_ranking_pairs" in batch:
+            weight = self.depth_ranking_weight(self.step)
+            if weight > 0:
+                loss_dict["depth_ranking_loss"] = weight * self._ranking_loss(outputs, batch)
+        return loss_dict
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        metrics = super().get_metrics_dict(outputs, batch)
+        if self.training:
+            metrics["depth_ranking_weight"] = torch.tensor(self.depth_ranking_weight(self.step))
+        return metrics

@@ -1,0 +1,67 @@
+"""End to end: train the CPU preset on a small simulated capture, then load it the way ns-viewer does."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+LOAD_AND_EVALUATE = """
+import json, sys
+from pathlib import Path
+from nerfstudio.utils.eval_utils import eval_setup
+from benchmarks.geometry_metrics import evaluate_views
+_, pipeline, ckpt, step = eval_setup(Path(sys.argv[1]), test_mode="inference")
+m = evaluate_views(pipeline, Path(sys.argv[2]), "train", max_views=4)
+print("RESULT" + json.dumps({"step": step, "psnr": m.psnr, "depth": m.depth_median_abs_error_m, "ckpt": str(ckpt)}))
+"""
+
+
+def test_cpu_preset_trains_and_reloads(tmp_path: Path):
+    from benchmarks.geometry_metrics import evaluate_views
+    from lerftogo_method.lerftogo_config import lerftogo_cpu_config  # before nerfstudio.utils.writer (import cycle)
+    from nerfstudio.utils import writer
+    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+
+    capture = tmp_path / "mugs"
+    run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=160, height=90, num_frames=40, seed=0, progress=False))
+
+    config = lerftogo_cpu_config()
+    config.data = capture
+    config.pipeline.datamanager.data = capture
+    config.output_dir = tmp_path / "outputs"
+    config.vis = "tensorboard"
+    config.max_num_iterations = 300
+    config.steps_per_save = 300
+    config.steps_per_eval_batch = 10_000
+    config.steps_per_eval_image = 10_000
+    config.set_timestamp()
+    config.save_config()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    try:
+        before = evaluate_views(trainer.pipeline, capture, "train", max_views=4)
+        trainer.train()
+        after = evaluate_views(trainer.pipeline, capture, "train", max_views=4)
+    finally:
+        writer.EVENT_WRITERS.clear()
+        writer.EVENT_STORAGE.clear()
+    # Measured here: PSNR ~13 -> ~21 dB, tabletop depth error from metres to ~2 cm.
+    assert after.psnr > before.psnr + 5.0, (before, after)
+    assert after.psnr > 18.0, after
+    assert after.depth_median_abs_error_m < 0.5 * before.depth_median_abs_error_m, (before, after)
+    assert after.depth_median_abs_error_m < 0.05, after
+
+    config_yml = config.get_base_dir() / "config.yml"
+    proc = subprocess.run([sys.executable, "-c", LOAD_AND_EVALUATE, str(config_yml), str(capture)],
+                          capture_output=True, text=True, timeout=300, env={"PYTHONWARNINGS": "ignore", **__import__("os").environ})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.split("RESULT")[-1])
+    assert result["step"] == 299
+    assert result["psnr"] == pytest.approx(after.psnr, abs=0.05)
+    assert result["depth"] == pytest.approx(after.depth_median_abs_error_m, rel=0.05)
