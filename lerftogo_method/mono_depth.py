@@ -37,6 +37,8 @@ class MonoDepthConfig:
     """Where the monocular depth prior comes from (see module docstring)."""
     zoedepth_model: str = "Intel/zoedepth-nyu-kitti"
     """Hugging Face model id (or a local directory) for ``zoedepth``."""
+    local_files_only: bool = False
+    """Never contact the Hugging Face hub; use only weights already cached (or a local directory)."""
     oracle_noise: float = 0.02
     """``oracle-depth``: relative per-pixel noise (standard deviation)."""
     oracle_seed: int = 0
@@ -47,6 +49,7 @@ class MonoDepthConfig:
         """The settings that change the output (the cache key)."""
         d = asdict(self)
         d.pop("cache_dir")
+        d.pop("local_files_only")
         if self.extractor != "zoedepth":
             d.pop("zoedepth_model")
         if self.extractor != "oracle-depth":
@@ -79,14 +82,14 @@ def oracle_distort(depth: Float[np.ndarray, "H W"], noise: float, rng: np.random
 class ZoeDepthEstimator:
     """ZoeDepth through transformers; ``model``/``processor`` may be injected (tests use random weights)."""
 
-    def __init__(self, model_name: str, device: str = "cpu", model=None, processor=None) -> None:
+    def __init__(self, model_name: str, device: str = "cpu", model=None, processor=None, local_files_only: bool = False) -> None:
         import torch
         from transformers import ZoeDepthForDepthEstimation, ZoeDepthImageProcessor
 
         if model is None:
             try:
-                model = ZoeDepthForDepthEstimation.from_pretrained(model_name)
-                processor = ZoeDepthImageProcessor.from_pretrained(model_name)
+                model = ZoeDepthForDepthEstimation.from_pretrained(model_name, local_files_only=local_files_only)
+                processor = ZoeDepthImageProcessor.from_pretrained(model_name, local_files_only=local_files_only)
             except (OSError, ValueError) as err:
                 raise MissingWeightsError(
                     f"ZoeDepth weights '{model_name}' are not available ({type(err).__name__}). On a connected machine run "
@@ -127,7 +130,7 @@ def build_depth_fn(config: MonoDepthConfig, depth_filenames: Optional[Sequence[P
 
         return oracle
     if config.extractor == "zoedepth":
-        estimator = ZoeDepthEstimator(config.zoedepth_model, device=device)
+        estimator = ZoeDepthEstimator(config.zoedepth_model, device=device, local_files_only=config.local_files_only)
         return lambda image, i: estimator(image)
     raise ValueError(f"unknown mono depth extractor {config.extractor!r}")
 

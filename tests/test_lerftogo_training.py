@@ -65,3 +65,11 @@ def test_cpu_preset_trains_and_reloads(tmp_path: Path):
     assert result["step"] == 299
     assert result["psnr"] == pytest.approx(after.psnr, abs=0.05)
     assert result["depth"] == pytest.approx(after.depth_median_abs_error_m, rel=0.05)
+
+
+def test_ns_train_lists_the_methods():
+    """The entry points register both methods with nerfstudio's own CLI."""
+    exe = Path(sys.executable).with_name("ns-train")
+    proc = subprocess.run([str(exe), "lerftogo-cpu", "--help"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "depth-ranking-mult" in proc.stdout and "mono-depth.extractor" in proc.stdout

@@ -69,11 +69,9 @@ def test_dataset_and_oracle_extractors_use_cache(tmp_path):
         compute_mono_depths(oracle, images, tmp_path, None, progress=False)
 
 
-def test_zoedepth_offline_error_names_the_weights(monkeypatch, tmp_path):
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setenv("HF_HOME", str(tmp_path))
+def test_zoedepth_offline_error_names_the_weights(tmp_path):
     with pytest.raises(MissingWeightsError, match="Intel/zoedepth-nyu-kitti") as info:
-        ZoeDepthEstimator("Intel/zoedepth-nyu-kitti")
+        ZoeDepthEstimator("Intel/zoedepth-nyu-kitti", local_files_only=True)
     assert "huggingface-cli download" in str(info.value)
 
 

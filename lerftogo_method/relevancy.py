@@ -1,0 +1,76 @@
+"""LERF relevancy and scale search.
+
+Relevancy of a language embedding ``e`` for a positive phrase ``p`` against canonical negatives
+``n_1..n_K`` (LERF): for each negative, the pairwise softmax ``exp(s·e·p) / (exp(s·e·p) + exp(s·e·n_k))``
+with temperature ``1/s`` (s = 10 as LERF); the relevancy is the minimum over negatives, so a point
+is relevant only if it beats *every* generic phrase. Values lie in (0, 1); 0.5 means "no better than
+'stuff'".
+
+Scale search: CLIP semantics depend on how much context a crop holds, so a query is evaluated at a
+grid of physical scales and the scale with the highest activation wins (the maximum over the points
+considered — an optional mask restricts them, which is how a part query is conditioned on an object).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional, Sequence, Tuple
+
+import torch
+from jaxtyping import Bool, Float
+from torch import Tensor
+
+CANONICAL_NEGATIVES: Tuple[str, ...] = ("object", "things", "stuff", "texture")
+LERF_SOFTMAX_SCALE = 10.0
+
+
+def relevancy(
+    embeddings: Float[Tensor, "*bs D"],
+    positive: Float[Tensor, "D"],
+    negatives: Float[Tensor, "K D"],
+    softmax_scale: float = LERF_SOFTMAX_SCALE,
+) -> Float[Tensor, "*bs"]:
+    """LERF relevancy (min over negatives of the pairwise softmax). Embeddings need not be normalised;
+    they are normalised here so that rendered (averaged) embeddings behave like encoder outputs."""
+    e = torch.nn.functional.normalize(embeddings.float(), dim=-1)
+    pos = e @ torch.nn.functional.normalize(positive.float(), dim=-1)
+    neg = e @ torch.nn.functional.normalize(negatives.float(), dim=-1).T
+    pairwise = torch.sigmoid(softmax_scale * (pos.unsqueeze(-1) - neg))  # = exp(a) / (exp(a) + exp(b))
+    return pairwise.min(dim=-1).values
+
+
+@dataclass
+class ScaleSearchResult:
+    relevancy: Tensor
+    """Relevancy at the chosen scale for every point/pixel (not only the masked ones)."""
+    scale: float
+    """The chosen scale (metres)."""
+    activation: float
+    """The maximum relevancy over the considered points at that scale."""
+    per_scale_activation: Tensor
+
+
+def scale_search(
+    embed_at_scale: Callable[[float], Float[Tensor, "*bs D"]],
+    positive: Float[Tensor, "D"],
+    negatives: Float[Tensor, "K D"],
+    scales: Sequence[float],
+    mask: Optional[Bool[Tensor, "*bs"]] = None,
+    softmax_scale: float = LERF_SOFTMAX_SCALE,
+) -> ScaleSearchResult:
+    """Evaluate relevancy at each scale; keep the scale whose maximum over ``mask`` (or all) is highest."""
+    if len(scales) == 0:
+        raise ValueError("scale search needs at least one scale")
+    best: Optional[Tuple[float, float, Tensor]] = None
+    activations = []
+    for s in scales:
+        rel = relevancy(embed_at_scale(float(s)), positive, negatives, softmax_scale)
+        considered = rel if mask is None else rel[mask]
+        if considered.numel() == 0:
+            raise ValueError("the mask selects no points")
+        act = float(considered.max())
+        activations.append(act)
+        if best is None or act > best[1]:
+            best = (float(s), act, rel)
+    assert best is not None
+    return ScaleSearchResult(relevancy=best[2], scale=best[0], activation=best[1], per_scale_activation=torch.tensor(activations))
