@@ -1,0 +1,86 @@
+"""The LERF language field: its own hash grid, a scale-conditioned CLIP head and a 128-d DINO head.
+
+Positions are the geometry's ray samples (contracted into [0, 1]^3 the same way as the Nerfacto
+field), so the language field lives in the same space; it is rendered with the geometry's weights,
+detached, so language supervision never moves geometry (LERF).
+
+* CLIP head: input = grid features ++ the sample's physical scale (the size, in metres, that the
+  supervising image crop spans at that sample's distance); output normalised, dimension of the
+  extractor (512 for ViT-B/16, 384 for the oracle's sentence encoder).
+* DINO head: grid features only (DINO features do not depend on a crop size); 128-d, unnormalised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from jaxtyping import Float
+from nerfstudio.field_components.mlp import MLP
+from nerfstudio.field_components.spatial_distortions import SpatialDistortion
+from nerfstudio.data.scene_box import SceneBox
+from torch import Tensor, nn
+
+from lerftogo_method.hash_encoding import HashEncoding
+
+SCALE_INPUT_PER_METRE = 10.0
+"""The CLIP head sees scale in decimetres, which keeps its input near 1 for tabletop crops."""
+
+
+@dataclass
+class LanguageFieldConfig:
+    num_levels: int = 16
+    """Paper: 16 levels."""
+    min_res: int = 16
+    max_res: int = 256
+    """Paper: maximum resolution 256."""
+    log2_hashmap_size: int = 19
+    features_per_level: int = 2
+    clip_hidden_dim: int = 256
+    clip_num_layers: int = 3
+    dino_hidden_dim: int = 256
+    dino_num_layers: int = 2
+    dino_dim: int = 128
+
+
+class LanguageField(nn.Module):
+    def __init__(self, config: LanguageFieldConfig, clip_dim: int, aabb: Tensor,
+                 spatial_distortion: Optional[SpatialDistortion] = None) -> None:
+        super().__init__()
+        self.config = config
+        self.clip_dim = clip_dim
+        self.register_buffer("aabb", aabb.clone())
+        self.spatial_distortion = spatial_distortion
+        self.encoding = HashEncoding(config.num_levels, config.min_res, config.max_res, config.log2_hashmap_size, config.features_per_level)
+        grid_dim = self.encoding.get_out_dim()
+        self.clip_net = MLP(grid_dim + 1, config.clip_num_layers, config.clip_hidden_dim, out_dim=clip_dim,
+                            activation=nn.ReLU(), implementation="torch")
+        self.dino_net = MLP(grid_dim, config.dino_num_layers, config.dino_hidden_dim, out_dim=config.dino_dim,
+                            activation=nn.ReLU(), implementation="torch")
+
+    def grid_features(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs F"]:
+        """Hash-grid features at scene-space positions (contracted like the Nerfacto field)."""
+        if self.spatial_distortion is not None:
+            x = (self.spatial_distortion(positions) + 2.0) / 4.0
+        else:
+            x = SceneBox.get_normalized_positions(positions, self.aabb)
+        return self.encoding(x.view(-1, 3)).view(*positions.shape[:-1], -1)
+
+    def clip(self, features: Float[Tensor, "*bs F"], scale_m: Float[Tensor, "*bs 1"]) -> Float[Tensor, "*bs D"]:
+        inp = torch.cat([features, scale_m * SCALE_INPUT_PER_METRE], dim=-1)
+        out = self.clip_net(inp.view(-1, inp.shape[-1])).view(*features.shape[:-1], -1)
+        return torch.nn.functional.normalize(out, dim=-1)
+
+    def dino(self, features: Float[Tensor, "*bs F"]) -> Float[Tensor, "*bs 128"]:
+        return self.dino_net(features.view(-1, features.shape[-1])).view(*features.shape[:-1], -1)
+
+
+def render_clip(weights: Float[Tensor, "*rays S 1"], clip: Float[Tensor, "*rays S D"]) -> Float[Tensor, "*rays D"]:
+    """Weighted mean of the normalised sample embeddings, renormalised (LERF's CLIP renderer)."""
+    return torch.nn.functional.normalize(torch.sum(weights * clip, dim=-2), dim=-1)
+
+
+def render_features(weights: Float[Tensor, "*rays S 1"], values: Float[Tensor, "*rays S C"]) -> Float[Tensor, "*rays C"]:
+    """Weighted sum (for DINO: no normalisation, as supervised)."""
+    return torch.sum(weights * values, dim=-2)
