@@ -1,0 +1,126 @@
+"""``lerftogo-execute``: pick the best feasible grasp from a ranked grasp file and execute it on the UR5.
+
+Grasps are a best-first ``.npy`` of shape (N, 17) (graspnetAPI rows) in the robot's world frame
+(metres, z up, origin at the table-top centre), as the grasping stage exports them. They are tried in
+order; the first one with a collision-free pre-grasp -> grasp -> lift (paper appendix "Motion
+Planning") is executed: open, move to the pre-grasp, approach, close, lift 10 cm. ``--scene-points``
+(a .ply/.pcd point cloud or an (M, 3) .npy, same frame) adds the scene to the collision checks.
+``--dry-run`` plans from ``--q-start`` (default: the home configuration), prints every command and
+sends none.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional, Tuple
+
+import numpy as np
+import tyro
+from rich.console import Console
+from rich.table import Table
+
+from robot.motion_planning import GraspPlan, MotionPlannerConfig
+from robot.ur_driver import LimitViolation, MotionFailed, RobotStoppedError, URDriverConfig
+
+CONSOLE = Console(width=120)
+
+
+@dataclass
+class ExecuteCLIConfig:
+    grasps: Path
+    """Ranked grasps, (N, 17) .npy, best first, world frame."""
+    robot_ip: str = ""
+    """The UR controller's address (not needed for --dry-run)."""
+    scene_points: Optional[Path] = None
+    """Scene point cloud for collision checks (.ply, .pcd or (M, 3) .npy), world frame."""
+    object_points: Optional[Path] = None
+    """Points of the object to be grasped (ignored while lifting, as they move with the gripper)."""
+    dry_run: bool = False
+    q_start: Optional[Tuple[float, float, float, float, float, float]] = None
+    """Dry run: joint angles to plan from (default: the robot's home configuration)."""
+    max_tries: Optional[int] = None
+    """Only consider the first this many grasps."""
+    planner: MotionPlannerConfig = field(default_factory=MotionPlannerConfig)
+    driver: URDriverConfig = field(default_factory=URDriverConfig)
+
+
+def load_points(path: Path) -> np.ndarray:
+    """(M, 3) float array from a .npy or an Open3D-readable point cloud."""
+    if not path.is_file():
+        raise ValueError(f"point cloud {path} does not exist")
+    if path.suffix == ".npy":
+        pts = np.load(path)
+    else:
+        import open3d as o3d
+
+        pts = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+    pts = np.asarray(pts, float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise ValueError(f"{path}: expected a non-empty (M, 3) point cloud, got shape {pts.shape}")
+    return pts
+
+
+def load_grasps(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise ValueError(f"grasp file {path} does not exist")
+    grasps = np.load(path)
+    if grasps.ndim != 2 or grasps.shape[1] != 17 or len(grasps) == 0:
+        raise ValueError(f"{path}: expected grasps of shape (N, 17), got {grasps.shape}")
+    if not np.all(np.isfinite(grasps)):
+        raise ValueError(f"{path}: grasps contain NaN or infinite values")
+    return grasps.astype(float)
+
+
+def plans_table(plans: List[GraspPlan]) -> Table:
+    table = Table(title="grasps tried (best first)")
+    for col in ("#", "score", "width", "result"):
+        table.add_column(col)
+    for i, p in enumerate(plans):
+        assert p.grasp is not None
+        verdict = "[green]feasible[/green]" + (" (wrist flipped)" if p.flipped else "") if p.feasible else p.reason
+        table.add_row(str(i), f"{p.grasp.score:.3f}", f"{p.grasp.width * 1000:.0f} mm", verdict)
+    return table
+
+
+def main(config: ExecuteCLIConfig) -> int:
+    driver_cfg = config.driver
+    driver_cfg.robot_ip = config.robot_ip or driver_cfg.robot_ip
+    driver_cfg.dry_run = config.dry_run or driver_cfg.dry_run
+    driver_cfg.robot = config.planner.robot  # one robot description for planning and driving
+    if config.q_start is not None:
+        driver_cfg.dry_run_q = tuple(config.q_start)
+    try:
+        grasps = load_grasps(config.grasps)
+        scene = load_points(config.scene_points) if config.scene_points is not None else None
+        obj = load_points(config.object_points) if config.object_points is not None else None
+        if not driver_cfg.dry_run and not driver_cfg.robot_ip:
+            raise ValueError("--robot-ip is required (or use --dry-run)")
+        with driver_cfg.setup() as driver:
+            q_start = driver.current_q()
+            planner = config.planner.setup(scene)
+            index, plans = planner.select_grasp(grasps, q_start, object_points=obj, max_tries=config.max_tries)
+            CONSOLE.print(plans_table(plans))
+            if index is None:
+                CONSOLE.print(f"[bold red]no feasible grasp[/bold red] among the {len(plans)} tried")
+                return 1
+            CONSOLE.print(f"executing grasp {index} ({plans[index].branches_tried} IK branch(es) tried)")
+            report = driver.execute_grasp_plan(plans[index])
+    except (ValueError, LimitViolation) as err:
+        CONSOLE.print(f"[bold red]error:[/bold red] {err}")
+        return 2
+    except (RobotStoppedError, MotionFailed, RuntimeError, TimeoutError, ConnectionError) as err:
+        CONSOLE.print(f"[bold red]robot error:[/bold red] {err}")
+        return 3
+    held = "" if report.holding is None else (" — holding an object" if report.holding else " — [yellow]gripper closed on nothing[/yellow]")
+    CONSOLE.print(f"[bold green]done[/bold green]{' (dry run)' if report.dry_run else ''}: {' -> '.join(report.steps)}{held}")
+    return 0
+
+
+def entrypoint() -> None:
+    sys.exit(main(tyro.cli(ExecuteCLIConfig, description=__doc__)))
+
+
+if __name__ == "__main__":
+    entrypoint()
