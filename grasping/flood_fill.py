@@ -1,0 +1,185 @@
+"""DINO flood fill: grow an object mask from a seed point over a metric radius neighbourhood.
+
+The paper ("3D Object Extraction" and appendix): starting at the most relevant 3D point, "iteratively
+grow the object mask by including neighboring points to the frontier which lie within a threshold DINO
+similarity", the similarity being "the L2 norm of the difference between the current embedding and the
+DINO embedding at the initial 3D point", both first projected onto the first PCA component of the
+top-down image (:meth:`grasping.foreground.ForegroundProjection.project`).
+
+Because every candidate is compared with the **seed's** feature (not with the neighbour that reached
+it), the frontier-wise fill has a closed form: the result is the connected component containing the
+seed of the graph whose nodes are the *eligible* points (feature distance to the seed below the
+threshold) and whose edges join eligible points at most ``radius`` apart. Two exact implementations:
+
+* ``"graph"`` (default): all radius pairs among the eligible points at once (``cKDTree.query_pairs``,
+  C code, ndarray output) and ``scipy.sparse.csgraph.connected_components``. Its cost grows with the
+  number of eligible points, which on a tabletop is the object plus look-alikes -- never the table.
+* ``"frontier"``: the literal frontier-wise fill, one ``query_ball_point`` call on the whole frontier per
+  iteration, on a KD-tree of the eligible points; it touches only the seed's component, so it wins when
+  many far-away points are eligible (e.g. a huge threshold, or the seed on the table).
+
+The radius is metric (the cloud is in world metres); the default 6 mm joins points of a NeRF cloud
+sampled at 1-3 mm but not across the gap between two objects a centimetre apart.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import Callable, List, Literal, Optional, Sequence, Union
+
+import numpy as np
+from jaxtyping import Float, Int
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+__all__ = ["FloodFill", "FloodFillConfig", "flood_fill", "flood_fill_instances"]
+
+Projection = Callable[[np.ndarray], np.ndarray]
+Seed = Union[int, np.integer, Sequence[float], np.ndarray]
+
+
+@dataclass
+class FloodFillConfig:
+    """Flood-fill thresholds; ``setup(points, features, projection)`` builds a :class:`FloodFill`."""
+
+    _target: type = field(default_factory=lambda: FloodFill)
+    radius: float = 0.006
+    """Neighbourhood radius in metres (world frame)."""
+    threshold: float = 0.25
+    """Maximum feature distance to the seed. Absolute, or times the projected features' standard
+    deviation over the cloud when ``relative_threshold`` (the DINO scale depends on the model)."""
+    relative_threshold: bool = True
+    max_distance: Optional[float] = None
+    """Optional cap (metres) on the distance from the seed, against leaks along look-alike surfaces."""
+    method: Literal["graph", "frontier"] = "graph"
+
+    def setup(
+        self,
+        points: Float[np.ndarray, "N 3"],
+        features: Float[np.ndarray, "N C"],
+        projection: Optional[Projection] = None,
+    ) -> "FloodFill":
+        return self._target(self, points, features, projection)
+
+
+class FloodFill:
+    """A cloud with its projected features, ready to fill from any number of seeds."""
+
+    def __init__(
+        self,
+        config: FloodFillConfig,
+        points: Float[np.ndarray, "N 3"],
+        features: Float[np.ndarray, "N C"],
+        projection: Optional[Projection] = None,
+    ) -> None:
+        if config.radius <= 0:
+            raise ValueError(f"flood-fill radius must be positive, got {config.radius}")
+        self.config = config
+        self.points = np.asarray(points, dtype=np.float64)
+        f = np.asarray(features)
+        if f.ndim == 1:
+            f = f[:, None]
+        if len(f) != len(self.points):
+            raise ValueError(f"{len(self.points)} points but {len(f)} feature vectors")
+        proj = np.asarray(projection(f) if projection is not None else f, dtype=np.float32)
+        self.features: Float[np.ndarray, "N K"] = proj.reshape(len(self.points), -1)
+        if config.relative_threshold:
+            scale = float(np.sqrt(self.features.var(axis=0).sum())) if len(self.features) else 1.0
+            self.threshold = config.threshold * (scale if scale > 0 else 1.0)
+        else:
+            self.threshold = float(config.threshold)
+        self._tree: Optional[cKDTree] = None
+
+    @property
+    def tree(self) -> cKDTree:
+        """KD-tree over the whole cloud (built on first use: only seeds given as positions need it)."""
+        if self._tree is None:
+            self._tree = cKDTree(self.points)
+        return self._tree
+
+    def seed_index(self, seed: Seed) -> int:
+        s = np.asarray(seed)
+        if s.ndim == 0:
+            i = int(s)
+            if not 0 <= i < len(self.points):
+                raise IndexError(f"seed index {i} outside a cloud of {len(self.points)} points")
+            return i
+        return int(self.tree.query(s.reshape(3))[1])
+
+    def eligible(self, seed: int) -> np.ndarray:
+        """Indices whose feature distance to the seed is below the threshold (and within max_distance)."""
+        d = self.features - self.features[seed]
+        dist2 = np.einsum("nk,nk->n", d, d) if d.shape[1] > 1 else d[:, 0] ** 2
+        ok = dist2 < self.threshold**2
+        if self.config.max_distance is not None:
+            r = self.points - self.points[seed]
+            ok &= np.einsum("nk,nk->n", r, r) <= self.config.max_distance**2
+        ok[seed] = True
+        return np.flatnonzero(ok)
+
+    def fill(self, seed: Seed) -> Int[np.ndarray, "M"]:
+        """Sorted indices of the points reached from ``seed`` (an index or a 3D position)."""
+        s = self.seed_index(seed)
+        cand = self.eligible(s)
+        local_seed = int(np.searchsorted(cand, s))
+        sub = self.points[cand]
+        if self.config.method == "graph":
+            reached = _component_graph(sub, local_seed, self.config.radius)
+        elif self.config.method == "frontier":
+            reached = _component_frontier(sub, local_seed, self.config.radius)
+        else:
+            raise ValueError(f"unknown flood-fill method {self.config.method!r}")
+        return cand[reached]
+
+    def fill_many(self, seeds: Sequence[Seed]) -> List[Int[np.ndarray, "M"]]:
+        return [self.fill(s) for s in seeds]
+
+
+def _component_graph(points: np.ndarray, seed: int, radius: float) -> np.ndarray:
+    n = len(points)
+    if n == 1:
+        return np.zeros(1, dtype=np.int64)
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.array([seed], dtype=np.int64)
+    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
+    _, labels = connected_components(graph, directed=False)
+    return np.flatnonzero(labels == labels[seed])
+
+
+def _component_frontier(points: np.ndarray, seed: int, radius: float) -> np.ndarray:
+    tree = cKDTree(points)
+    visited = np.zeros(len(points), dtype=bool)
+    visited[seed] = True
+    frontier = np.array([seed])
+    while len(frontier):
+        hits = tree.query_ball_point(points[frontier], r=radius, return_sorted=False)
+        nb = np.fromiter(itertools.chain.from_iterable(hits), dtype=np.int64)
+        nb = np.unique(nb[~visited[nb]])
+        visited[nb] = True
+        frontier = nb
+    return np.flatnonzero(visited)
+
+
+def flood_fill(
+    points: Float[np.ndarray, "N 3"],
+    features: Float[np.ndarray, "N C"],
+    seed: Seed,
+    config: Optional[FloodFillConfig] = None,
+    projection: Optional[Projection] = None,
+) -> Int[np.ndarray, "M"]:
+    """Indices of the object grown from ``seed``; see the module docstring for the rule."""
+    return (config or FloodFillConfig()).setup(points, features, projection).fill(seed)
+
+
+def flood_fill_instances(
+    points: Float[np.ndarray, "N 3"],
+    features: Float[np.ndarray, "N C"],
+    seeds: Sequence[Seed],
+    config: Optional[FloodFillConfig] = None,
+    projection: Optional[Projection] = None,
+) -> List[Int[np.ndarray, "M"]]:
+    """One region per seed (projection computed once); regions may overlap if seeds look alike."""
+    return (config or FloodFillConfig()).setup(points, features, projection).fill_many(seeds)

@@ -1,0 +1,130 @@
+"""Rank grasps by task semantics: s = w_sem * median part relevancy in the grasp volume + w_geom * confidence.
+
+The paper ("Grasping"): "The semantic score s_sem for a given grasp is computed as the median LERF
+relevancy of points within the grasp volume. The geometric score s_geom is the confidence output from
+GraspNet ... we combine the grasp score s = 0.95 s_sem + 0.05 s_geom".
+
+Fixed here: the grasp volume is the box between the jaws in the grasp frame,
+``|y| <= width/2``, ``-finger_base <= x <= depth``, ``|z| <= height/2`` (each grasp's own width, depth and
+height; ``finger_base`` = 0.02 as in graspnetAPI); the points are the *object's* points (the flood-fill
+mask) with their conditional part relevancy; a grasp with no object point in its volume scores 0
+semantically; the median of an even count is the mean of the two middle values. The geometric score
+is the planner's confidence (column 0 of the input rows). The returned rows carry the combined score
+``s`` in column 0, best first; the parts are returned alongside.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+from jaxtyping import Float, Int
+from scipy.spatial import cKDTree
+
+from grasping.grasp_array import DEPTH, HEIGHT, SCORE, WIDTH, check_grasps, rotations, translations, with_scores
+
+__all__ = ["RankedGrasps", "RankingConfig", "grasp_volume_median", "rank_grasps"]
+
+
+@dataclass
+class RankingConfig:
+    semantic_weight: float = 0.95
+    geometric_weight: float = 0.05
+    finger_base: float = 0.02
+    """The grasp volume starts this far behind the centre along the approach (graspnetAPI)."""
+
+
+@dataclass
+class RankedGrasps:
+    grasps: Float[np.ndarray, "N 17"]
+    """Sorted best first; column 0 holds the combined score."""
+    order: Int[np.ndarray, "N"]
+    """``grasps[i]`` is input row ``order[i]``."""
+    score: Float[np.ndarray, "N"]
+    semantic: Float[np.ndarray, "N"]
+    geometric: Float[np.ndarray, "N"]
+    num_points: Int[np.ndarray, "N"]
+    """Object points inside each grasp volume."""
+
+    def parts(self) -> dict:
+        """Score parts as lists, for ``grasps.json``."""
+        return {
+            "score": self.score.tolist(),
+            "semantic": self.semantic.tolist(),
+            "geometric": self.geometric.tolist(),
+            "num_points_in_volume": self.num_points.tolist(),
+            "input_index": self.order.tolist(),
+        }
+
+
+def grasp_volume_median(
+    grasps: Float[np.ndarray, "N 17"],
+    points: Float[np.ndarray, "M 3"],
+    values: Float[np.ndarray, "M"],
+    finger_base: float = 0.02,
+    tree: Optional[cKDTree] = None,
+) -> tuple[Float[np.ndarray, "N"], Int[np.ndarray, "N"]]:
+    """Median of ``values`` over the points inside each grasp's jaw box (0 where none), and the counts."""
+    g = check_grasps(grasps)
+    n = len(g)
+    med, cnt = np.zeros(n), np.zeros(n, dtype=np.int64)
+    if n == 0 or len(points) == 0:
+        return med, cnt
+    R, t = rotations(g), translations(g)
+    half_w, half_h, depth = g[:, WIDTH] / 2, g[:, HEIGHT] / 2, g[:, DEPTH]
+    # Ball around each box's centre with the box's half-diagonal: a superset, then the exact box test.
+    mid = 0.5 * (depth - finger_base)
+    centres = t + R[:, :, 0] * mid[:, None]
+    radius = np.sqrt((0.5 * (depth + finger_base)) ** 2 + half_w**2 + half_h**2) + 1e-9
+    tree = tree if tree is not None else cKDTree(points)
+    hits = tree.query_ball_point(centres, r=radius)
+    lengths = np.fromiter((len(h) for h in hits), dtype=np.int64, count=n)
+    idx = np.fromiter(itertools.chain.from_iterable(hits), dtype=np.int64, count=int(lengths.sum()))
+    row = np.repeat(np.arange(n), lengths)
+    local = np.einsum("kij,ki->kj", R[row], points[idx] - t[row])  # R^T (p - t)
+    eps = 1e-9
+    inside = (
+        (np.abs(local[:, 1]) <= half_w[row] + eps)
+        & (local[:, 0] >= -finger_base - eps)
+        & (local[:, 0] <= depth[row] + eps)
+        & (np.abs(local[:, 2]) <= half_h[row] + eps)
+    )
+    row, v = row[inside], np.asarray(values, dtype=np.float64)[idx[inside]]
+    cnt = np.bincount(row, minlength=n)
+    order = np.lexsort((v, row))
+    v = v[order]
+    start = np.r_[0, np.cumsum(cnt)[:-1]]
+    has = cnt > 0
+    lo = start[has] + (cnt[has] - 1) // 2
+    hi = start[has] + cnt[has] // 2
+    med[has] = 0.5 * (v[lo] + v[hi])
+    return med, cnt
+
+
+def rank_grasps(
+    grasps: Float[np.ndarray, "N 17"],
+    object_points: Float[np.ndarray, "M 3"],
+    relevancy: Float[np.ndarray, "M"],
+    config: Optional[RankingConfig] = None,
+) -> RankedGrasps:
+    """Combined scores and the grasps sorted by them (stable: ties keep the input order)."""
+    cfg = config or RankingConfig()
+    g = check_grasps(grasps)
+    if len(object_points) != len(relevancy):
+        raise ValueError(f"{len(object_points)} object points but {len(relevancy)} relevancy values")
+    if not np.all(np.isfinite(relevancy)):
+        raise ValueError("relevancy contains NaN or infinite values")
+    semantic, count = grasp_volume_median(g, np.asarray(object_points, dtype=np.float64), relevancy, cfg.finger_base)
+    geometric = g[:, SCORE].copy()
+    score = cfg.semantic_weight * semantic + cfg.geometric_weight * geometric
+    order = np.argsort(-score, kind="stable")
+    return RankedGrasps(
+        grasps=with_scores(g, score)[order],
+        order=order,
+        score=score[order],
+        semantic=semantic[order],
+        geometric=geometric[order],
+        num_points=count[order],
+    )
