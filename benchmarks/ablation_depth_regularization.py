@@ -53,6 +53,8 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=320)
     parser.add_argument("--seed", type=int, default=42)
     parser.add_argument("--output", type=Path, default=None, help="write the table as JSON here too")
+    parser.add_argument("--variants", default="TT,TF,FT,FF",
+                        help="which (ranking, scaling) pairs to train, T/F each, comma-separated (default: all four)")
     args = parser.parse_args()
 
     from benchmarks.geometry_metrics import evaluate_views
@@ -62,14 +64,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         capture = Path(tmp) / args.scene
         run_sim_capture(SimCaptureConfig(scene=args.scene, output=capture, width=args.width, height=args.width * 9 // 16, progress=False))
-        for ranking in (True, False):
-            for scaling in (True, False):
-                pipeline, seconds = train_variant(capture, Path(tmp) / "out", args.steps, ranking, scaling, args.seed)
-                ev = evaluate_views(pipeline, capture, "eval")
-                tr = evaluate_views(pipeline, capture, "train", max_views=8)
-                rows.append({"depth_ranking": ranking, "gradient_scaling": scaling, "train_seconds": round(seconds, 1),
-                             "eval": ev.__dict__, "train": tr.__dict__})
-                print(json.dumps(rows[-1]), flush=True)
+        for variant in args.variants.split(","):
+            ranking, scaling = variant.strip().upper()[0] == "T", variant.strip().upper()[1] == "T"
+            pipeline, seconds = train_variant(capture, Path(tmp) / "out", args.steps, ranking, scaling, args.seed)
+            ev = evaluate_views(pipeline, capture, "eval")
+            tr = evaluate_views(pipeline, capture, "train", max_views=8)
+            rows.append({"depth_ranking": ranking, "gradient_scaling": scaling, "train_seconds": round(seconds, 1),
+                         "eval": ev.__dict__, "train": tr.__dict__})
+            print(json.dumps(rows[-1]), flush=True)
     print(f"\n{args.scene}, {args.steps} steps, {args.width}px; tabletop depth vs ground truth")
     print("ranking  scaling | eval: median err  <1cm  floaters  PSNR | train: median err  <1cm  floaters")
     for r in rows:
