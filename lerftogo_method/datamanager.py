@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Type
+from typing import Callable, Dict, List, Literal, Optional, Type, Union
 
 import numpy as np
 import torch
@@ -20,6 +20,9 @@ from torch import Tensor
 
 from lerftogo_method.dataparser import LerfTogoDataParserConfig
 from lerftogo_method.depth_ranking import DepthRankingPixelSamplerConfig
+from lerftogo_method.lerftogo_model import CLIP_EMBED_DIM, CLIP_TEXT_ENCODER
+from lerftogo_method.features import (DatasetFeatures, FeatureExtractionOptions, extract_dataset_features, make_clip_extractor,
+                                      pixel_centers, sample_patch_grid)
 from lerftogo_method.mono_depth import MonoDepthConfig, compute_mono_depths
 
 
@@ -50,10 +53,50 @@ class LerfTogoDataManagerConfig(VanillaDataManagerConfig):
     pixel_sampler: DepthRankingPixelSamplerConfig = field(default_factory=DepthRankingPixelSamplerConfig)
     mono_depth: MonoDepthConfig = field(default_factory=MonoDepthConfig)
     """Monocular depth prior for the depth-ranking loss."""
+    clip_extractor: Optional[str] = "openclip"
+    """CLIP extractor supervising the language field (``openclip``, ``oracle-clip``); None = no language field."""
+    dino_extractor: Optional[str] = "dino"
+    """DINO extractor (``dino``, ``oracle-dino``); used only with a CLIP extractor."""
+    feature_options: FeatureExtractionOptions = field(default_factory=lambda: FeatureExtractionOptions(progress=False))
+    """Options of both extractors and of the DINO PCA."""
+
+
 
 
 class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
     config: LerfTogoDataManagerConfig
+
+    def __init__(self, config: LerfTogoDataManagerConfig, device: Union[torch.device, str] = "cpu",
+                 test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0, **kwargs) -> None:
+        self.features: Optional[DatasetFeatures] = None
+        self._text_encoder = None
+        super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank, **kwargs)
+        if self.language_enabled:
+            meta = self.train_dataset.metadata
+            meta[CLIP_TEXT_ENCODER] = self.encode_text
+            if CLIP_EMBED_DIM not in meta:  # a loaded model (no extraction): the encoder tells its width
+                meta[CLIP_EMBED_DIM] = int(self.encode_text(["object"]).shape[-1])
+
+    @property
+    def language_enabled(self) -> bool:
+        return self.config.clip_extractor is not None
+
+    @property
+    def clip_embed_dim(self) -> Optional[int]:
+        return self.train_dataset.metadata.get(CLIP_EMBED_DIM)
+
+    @property
+    def text_encoder(self):
+        """The CLIP extractor (same name and options as the supervising one), built on first use."""
+        if self._text_encoder is None:
+            if self.config.clip_extractor is None:
+                raise RuntimeError("this datamanager has no CLIP extractor")
+            self._text_encoder = make_clip_extractor(self.config.clip_extractor, device=str(self.device),
+                                                     **dict(self.config.feature_options.clip))
+        return self._text_encoder
+
+    def encode_text(self, phrases: List[str]) -> Tensor:
+        return self.text_encoder.encode_text(list(phrases)).float()
 
     def data_dir(self) -> Path:
         data = Path(self.config.dataparser.data)
@@ -72,4 +115,46 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
             device=str(self.device),
         )
         dataset.set_mono_depths(depths)
+        if self.language_enabled:
+            self._setup_language()
         super().setup_train()
+
+    def _setup_language(self) -> None:
+        """Extract (or read cached) CLIP pyramids and DINO maps of the train images, ready on the device."""
+        self.features = extract_dataset_features(
+            self.config.clip_extractor, self.config.dino_extractor,
+            image_paths=list(self.train_dataparser_outputs.image_filenames), data_dir=self.data_dir(),
+            options=self.config.feature_options, device=str(self.device))
+        self.clip_geometry = self.features.geometry
+        self.clip_packed = self.features.pack_clip(self.device)
+        self.dino_maps = self.features.dino_stack(self.device) if self.features.dino else None
+        sizes = self.clip_geometry.crop_sizes
+        self.crop_range_px = (float(sizes.min()), float(sizes.max()))
+        self.train_dataset.metadata[CLIP_EMBED_DIM] = int(self.features.embed_dim)
+
+    def language_targets(self, indices: Tensor) -> Dict[str, Tensor]:
+        """For rays (camera, y, x): a random crop size each, its CLIP target, the DINO target, and the
+        crop's angular size ``crop_px / fy`` (radians, small-angle) for the model's metric scale."""
+        assert self.features is not None
+        cams, ys, xs = indices[:, 0].long(), indices[:, 1], indices[:, 2]
+        n = indices.shape[0]
+        lo, hi = self.crop_range_px
+        crop_px = lo + (hi - lo) * torch.rand(n, device=self.clip_packed.table.device)
+        pixels = pixel_centers(ys.to(crop_px.device), xs.to(crop_px.device))
+        out = {"clip": self.clip_geometry.interpolate(self.clip_packed, pixels, crop_px, image_indices=cams)}
+        if self.dino_maps is not None:
+            out["dino"] = sample_patch_grid(self.dino_maps, pixels, (self.clip_geometry.height, self.clip_geometry.width), cams)
+        fy = self.train_dataset.cameras.fy[cams.cpu(), 0].to(crop_px.device).float()
+        out["clip_crop_angle"] = (crop_px / fy)[:, None]
+        return out
+
+    def next_train(self, step: int):
+        ray_bundle, batch = super().next_train(step)
+        if self.features is not None:
+            targets = self.language_targets(batch["indices"])
+            angle = targets.pop("clip_crop_angle").to(ray_bundle.origins.device)
+            if ray_bundle.metadata is None:
+                ray_bundle.metadata = {}
+            ray_bundle.metadata["clip_crop_angle"] = angle
+            batch.update(targets)
+        return ray_bundle, batch

@@ -24,6 +24,7 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from lerftogo_method.checkpoint_compat import register_checkpoint_safe_globals
 from lerftogo_method.datamanager import LerfTogoDataManagerConfig
+from lerftogo_method.language_field import LanguageFieldConfig
 from lerftogo_method.lerftogo_model import LerfTogoModelConfig
 from lerftogo_method.mono_depth import MonoDepthConfig
 from lerftogo_method.schedule import StagedScheduleConfig
@@ -42,6 +43,10 @@ def _optimizers(max_steps: int) -> dict:
             "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max(max_steps, 1) * 10),
         },
+        "language": {  # the paper: weight decay 1e-7 on the language field
+            "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15, weight_decay=1e-7),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-3, max_steps=max(max_steps, 1) * 10),
+        },
         "camera_opt": {
             "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max_steps),
@@ -58,7 +63,8 @@ def lerftogo_paper_config() -> TrainerConfig:
         max_num_iterations=steps,
         mixed_precision=True,
         pipeline=VanillaPipelineConfig(
-            datamanager=LerfTogoDataManagerConfig(train_num_rays_per_batch=4096, eval_num_rays_per_batch=4096),
+            datamanager=LerfTogoDataManagerConfig(train_num_rays_per_batch=4096, eval_num_rays_per_batch=4096,
+                                                  clip_extractor="openclip", dino_extractor="dino"),
             model=LerfTogoModelConfig(
                 eval_num_rays_per_chunk=1 << 15,
                 average_init_density=0.01,
@@ -88,6 +94,8 @@ def lerftogo_cpu_config() -> TrainerConfig:
                 eval_num_rays_per_batch=1024,
                 pixel_sampler=DepthRankingPixelSamplerConfig(),
                 mono_depth=MonoDepthConfig(extractor="oracle-depth"),
+                clip_extractor="oracle-clip",
+                dino_extractor="oracle-dino",
             ),
             model=LerfTogoModelConfig(
                 eval_num_rays_per_chunk=1 << 12,
@@ -104,6 +112,7 @@ def lerftogo_cpu_config() -> TrainerConfig:
                 ],
                 proposal_warmup=600,
                 schedule=StagedScheduleConfig(settle_steps=100, ramp_steps=250),
+                language=LanguageFieldConfig(num_levels=12, log2_hashmap_size=16, clip_hidden_dim=128, dino_hidden_dim=128),
                 # Simulated poses are exact; for a real capture turn this back on (SO3xR3).
                 camera_optimizer=CameraOptimizerConfig(mode="off"),
             ),

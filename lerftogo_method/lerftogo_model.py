@@ -16,7 +16,7 @@ What differs from Nerfacto, and why:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Type
+from typing import Callable, Dict, List, Literal, Optional, Sequence, Tuple, Type
 
 import torch
 from nerfstudio.cameras.rays import RayBundle
@@ -28,12 +28,18 @@ from torch import Tensor, nn
 
 from lerftogo_method.dataparser import SCENE_UNITS_PER_METRE
 from lerftogo_method.depth_ranking import depth_ranking_loss
+from lerftogo_method.language_field import LanguageField, LanguageFieldConfig, render_clip, render_features
+from lerftogo_method.relevancy import CANONICAL_NEGATIVES, ScaleSearchResult, relevancy, scale_search
 from lerftogo_method.gradient_scaling import scale_gradients_by_distance
 from lerftogo_method.hash_encoding import HashEncoding
 from lerftogo_method.lazy_lpips import lpips_without_download
 from lerftogo_method.schedule import StagedScheduleConfig
 
 LARGE_HEAD_WIDTH = 128
+CLIP_EMBED_DIM = "clip_embed_dim"  # metadata keys written by LerfTogoDataManager
+CLIP_TEXT_ENCODER = "clip_text_encoder"
+DEFAULT_QUERY_SCALES_M: Tuple[float, ...] = tuple(round(0.01 + i * 0.01, 3) for i in range(30))
+"""LERF-style scale search grid: 1 cm to 30 cm."""
 
 
 def replace_hash_encodings(module: nn.Module) -> int:
@@ -74,6 +80,16 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     """Scale density/colour gradients by min(1, (d / d0)^2), d = distance to the camera."""
     gradient_scaling_distance: float = 0.15
     """d0 in metres: samples closer than this to a camera get damped gradients."""
+    language: LanguageFieldConfig = field(default_factory=LanguageFieldConfig)
+    """The language field, built when the datamanager supplies CLIP features (``clip_embed_dim``)."""
+    clip_loss_mult: float = 0.1
+    """Huber (delta 1.25) CLIP loss weight, as LERF."""
+    dino_loss_mult: float = 1.0
+    """MSE DINO loss weight."""
+    query_scales_m: Tuple[float, ...] = DEFAULT_QUERY_SCALES_M
+    """Physical scales (metres) searched for a query's relevancy."""
+    query_samples_per_ray: int = 8
+    """At query time the CLIP head runs on each ray's this many highest-weight samples only (0 = all)."""
 
 
 class LerfTogoModel(NerfactoModel):
@@ -92,6 +108,111 @@ class LerfTogoModel(NerfactoModel):
         metadata = self.kwargs.get("metadata") or {}
         self.scene_units_per_metre = float(metadata.get(SCENE_UNITS_PER_METRE, 1.0))
         self.step = 0
+        self.clip_embed_dim: Optional[int] = metadata.get(CLIP_EMBED_DIM)
+        self.text_encoder: Optional[Callable[[List[str]], Tensor]] = metadata.get(CLIP_TEXT_ENCODER)
+        self.language_field: Optional[LanguageField] = None
+        if self.clip_embed_dim:
+            self.language_field = LanguageField(cfg.language, int(self.clip_embed_dim), self.scene_box.aabb,
+                                                spatial_distortion=self.field.spatial_distortion)
+        self.positives: List[str] = []
+        self._positive_embeds: Optional[Tensor] = None
+        self._negative_embeds: Optional[Tensor] = None
+        self.chosen_scales: Dict[str, float] = {}
+
+    def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
+        groups = super().get_param_groups()
+        if self.language_field is not None:
+            groups["language"] = list(self.language_field.parameters())
+        return groups
+
+    # -- language queries -----------------------------------------------------------------
+    def _encode(self, phrases: List[str]) -> Tensor:
+        if self.text_encoder is None:
+            raise RuntimeError("no CLIP text encoder: the model was built without language features")
+        return self.text_encoder(list(phrases)).float().to(self.device)
+
+    def set_positives(self, phrases: Sequence[str]) -> None:
+        """Phrases whose relevancy eval / viewer renders produce (``relevancy_<i>``), against the canonical negatives."""
+        self.positives = list(phrases)
+        self.chosen_scales = {}
+        if not self.positives:
+            self._positive_embeds = None
+            return
+        emb = self._encode(self.positives + list(CANONICAL_NEGATIVES))
+        self._positive_embeds, self._negative_embeds = emb[: len(self.positives)], emb[len(self.positives):]
+
+    def _negatives(self) -> Tensor:
+        if self._negative_embeds is None:
+            self._negative_embeds = self._encode(list(CANONICAL_NEGATIVES))
+        return self._negative_embeds
+
+    @torch.no_grad()
+    def language_at_points(self, points: Tensor, scale_m: float) -> Tuple[Tensor, Tensor]:
+        """CLIP (N, D) at physical scale ``scale_m`` and DINO (N, 128) at scene-space points."""
+        assert self.language_field is not None, "no language field"
+        feats = self.language_field.grid_features(points.to(self.device).float())
+        scale = torch.full((*feats.shape[:-1], 1), float(scale_m), device=feats.device)
+        return self.language_field.clip(feats, scale), self.language_field.dino(feats)
+
+    @torch.no_grad()
+    def point_relevancy(self, points: Tensor, phrase: str, mask: Optional[Tensor] = None,
+                        scales: Optional[Sequence[float]] = None) -> ScaleSearchResult:
+        """Relevancy of ``phrase`` at 3D points, at the scale that activates most (within ``mask``, if given)."""
+        assert self.language_field is not None, "no language field"
+        feats = self.language_field.grid_features(points.to(self.device).float())
+        positive = self._encode([phrase])[0]
+
+        def embed(s: float) -> Tensor:
+            return self.language_field.clip(feats, torch.full((*feats.shape[:-1], 1), s, device=feats.device))
+
+        return scale_search(embed, positive, self._negatives(), list(scales or self.config.query_scales_m),
+                            mask=None if mask is None else mask.to(feats.device))
+
+    def language_active(self) -> bool:
+        return self.language_field is not None and (not self.training or self.config.schedule.language_active(self.step))
+
+    def _language_outputs(self, ray_bundle: RayBundle, ray_samples, weights: Tensor) -> Dict[str, Tensor]:
+        lf = self.language_field
+        assert lf is not None
+        weights = weights.detach()
+        positions = ray_samples.frustums.get_positions().detach()
+        outputs: Dict[str, Tensor] = {}
+        meta = ray_bundle.metadata or {}
+        if self.training:
+            feats = lf.grid_features(positions)
+            outputs["dino"] = render_features(weights, lf.dino(feats))
+            if "clip_crop_angle" in meta:
+                dist = ((ray_samples.frustums.starts + ray_samples.frustums.ends) / 2).detach()
+                scale_m = meta["clip_crop_angle"][..., None, :] * dist / self.scene_units_per_metre
+                outputs["clip"] = render_clip(weights, lf.clip(feats, scale_m))
+            return outputs
+        k = self.config.query_samples_per_ray
+        if k and k < weights.shape[-2]:  # queries: only the samples that carry the rendering
+            top = torch.topk(weights[..., 0], k, dim=-1).indices
+            weights = torch.gather(weights, -2, top[..., None])
+            positions = torch.gather(positions, -2, top[..., None].expand(*top.shape, 3))
+        feats = lf.grid_features(positions)
+        outputs["dino"] = render_features(weights, lf.dino(feats))
+        if self._positive_embeds is not None:
+            scales = list(self.config.query_scales_m)
+            rendered = torch.stack([render_clip(weights, lf.clip(feats, torch.full((*feats.shape[:-1], 1), s, device=feats.device)))
+                                    for s in scales], dim=-2)  # (R, n_scales, D)
+            for i, positive in enumerate(self._positive_embeds):
+                outputs[f"relevancy_scales_{i}"] = relevancy(rendered, positive, self._negative_embeds)
+        return outputs
+
+    @torch.no_grad()
+    def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle: RayBundle) -> Dict[str, Tensor]:
+        outputs = super().get_outputs_for_camera_ray_bundle(camera_ray_bundle)
+        for i, phrase in enumerate(self.positives):
+            key = f"relevancy_scales_{i}"
+            if key not in outputs:
+                continue
+            per_scale = outputs[key]  # (H, W, n_scales)
+            best = int(per_scale.reshape(-1, per_scale.shape[-1]).max(dim=0).values.argmax())
+            outputs[f"relevancy_{i}"] = per_scale[..., best: best + 1]
+            self.chosen_scales[phrase] = float(self.config.query_scales_m[best])
+        return outputs
 
     # -- schedule -------------------------------------------------------------------------
     def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
@@ -149,6 +270,8 @@ class LerfTogoModel(NerfactoModel):
             outputs["ray_samples_list"] = ray_samples_list  # type: ignore[assignment]
             if ray_bundle.metadata is not None and "directions_norm" in ray_bundle.metadata:
                 outputs["directions_norm"] = ray_bundle.metadata["directions_norm"]
+        if self.language_active():
+            outputs.update(self._language_outputs(ray_bundle, ray_samples, weights))
         for i in range(self.config.num_proposal_iterations):
             outputs[f"prop_depth_{i}"] = self.renderer_depth(weights=weights_list[i], ray_samples=ray_samples_list[i])
         return outputs
@@ -169,6 +292,13 @@ class LerfTogoModel(NerfactoModel):
             weight = self.depth_ranking_weight(self.step)
             if weight > 0:
                 loss_dict["depth_ranking_loss"] = weight * self._ranking_loss(outputs, batch)
+        if self.training and "clip" in outputs and "clip" in batch:
+            target = batch["clip"].to(outputs["clip"].device)
+            huber = torch.nn.functional.huber_loss(outputs["clip"], target, delta=1.25, reduction="none")
+            loss_dict["clip_loss"] = self.config.clip_loss_mult * huber.sum(dim=-1).mean()
+        if self.training and "dino" in outputs and "dino" in batch:
+            target = batch["dino"].to(outputs["dino"].device)
+            loss_dict["dino_loss"] = self.config.dino_loss_mult * torch.nn.functional.mse_loss(outputs["dino"], target)
         return loss_dict
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:

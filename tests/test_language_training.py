@@ -1,0 +1,126 @@
+"""The language field's training half: datamanager targets, the model's language outputs and losses,
+and a short CPU training on a simulated capture whose relevancy maps must find the queried things."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+
+def _datamanager(capture: Path, rays: int = 256):
+    from lerftogo_method.lerftogo_config import lerftogo_cpu_config  # before nerfstudio.utils.writer (import cycle)
+
+    config = lerftogo_cpu_config()
+    dm_config = config.pipeline.datamanager
+    dm_config.data = capture
+    dm_config.train_num_rays_per_batch = rays
+    return config, dm_config.setup(device="cpu", test_mode="val")
+
+
+def test_batch_carries_language_targets_and_crop_angle(mugs_capture: Path):
+    torch.set_num_threads(1)
+    _, dm = _datamanager(mugs_capture)
+    ray_bundle, batch = dm.next_train(0)
+    n = batch["indices"].shape[0]
+    assert batch["clip"].shape == (n, 384)
+    assert torch.allclose(batch["clip"].norm(dim=-1), torch.ones(n), atol=1e-3)
+    assert batch["dino"].shape == (n, 128)
+    angle = ray_bundle.metadata["clip_crop_angle"]
+    assert angle.shape == (n, 1)
+    lo, hi = dm.crop_range_px
+    fy = float(dm.train_dataset.cameras.fy[0])
+    assert float(angle.min()) >= lo / fy - 1e-6 and float(angle.max()) <= hi / fy + 1e-6
+    assert float(angle.std()) > 0  # a random crop size per ray
+    meta = dm.train_dataset.metadata
+    assert meta["clip_embed_dim"] == 384
+    text = meta["clip_text_encoder"](["blue mug", "handle"])
+    assert text.shape == (2, 384)
+
+
+def test_model_renders_and_supervises_language(mugs_capture: Path):
+    torch.set_num_threads(1)
+    config, dm = _datamanager(mugs_capture, rays=64)
+    model = config.pipeline.model.setup(scene_box=dm.train_dataset.scene_box, num_train_data=len(dm.train_dataset),
+                                        metadata=dm.train_dataset.metadata, device="cpu")
+    assert model.language_field is not None and "language" in model.get_param_groups()
+    ray_bundle, batch = dm.next_train(0)
+    model.train()
+    model.step = 0
+    assert "clip" not in model(ray_bundle)  # before the schedule starts language
+    model.step = config.pipeline.model.schedule.language_start_step
+    outputs = model(ray_bundle)
+    assert outputs["clip"].shape == batch["clip"].shape and outputs["dino"].shape == batch["dino"].shape
+    losses = model.get_loss_dict(outputs, batch, model.get_metrics_dict(outputs, batch))
+    assert {"clip_loss", "dino_loss"} <= set(losses)
+    (losses["clip_loss"] + losses["dino_loss"]).backward()
+    assert model.language_field.encoding.parameters().__next__().grad is not None
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.field.parameters())  # weights detached
+
+    model.eval()
+    model.set_positives(["blue mug"])
+    points = torch.zeros(5, 3)
+    clip, dino = model.language_at_points(points, 0.05)
+    assert clip.shape == (5, 384) and dino.shape == (5, 128)
+    result = model.point_relevancy(points, "handle", scales=[0.02, 0.1])
+    assert result.relevancy.shape == (5,) and result.scale in (0.02, 0.1)
+
+
+def _frame_labels(capture: Path, image_index: int, dm):
+    manifest = json.loads((capture / "ground_truth" / "manifest.json").read_text())
+    stem = Path(dm.train_dataparser_outputs.image_filenames[image_index]).stem
+    from PIL import Image
+
+    instance = np.asarray(Image.open(capture / "ground_truth" / "instance" / f"{stem}.png")).astype(np.int64)
+    part = np.asarray(Image.open(capture / "ground_truth" / "part" / f"{stem}.png")).astype(np.int64)
+    return manifest, instance, part
+
+
+@pytest.mark.slow
+def test_trained_relevancy_finds_the_blue_mug_and_handles(tmp_path: Path):
+    torch.set_num_threads(2)
+    from lerftogo_method.lerftogo_config import lerftogo_cpu_config
+    from nerfstudio.utils import writer
+    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+
+    capture = tmp_path / "mugs"
+    run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=160, height=90, num_frames=25, seed=0, progress=False))
+    config = lerftogo_cpu_config()
+    config.data = capture
+    config.pipeline.datamanager.data = capture
+    config.output_dir = tmp_path / "outputs"
+    config.vis = "tensorboard"
+    config.max_num_iterations = 300
+    config.steps_per_save = 10_000
+    config.steps_per_eval_batch = 10_000
+    config.steps_per_eval_image = 10_000
+    config.pipeline.model.query_scales_m = (0.02, 0.04, 0.07, 0.1, 0.15, 0.2)
+    config.set_timestamp()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    try:
+        trainer.train()
+    finally:
+        writer.EVENT_WRITERS.clear()
+        writer.EVENT_STORAGE.clear()
+    pipeline = trainer.pipeline
+    model, dm = pipeline.model, pipeline.datamanager
+    model.eval()
+    index = 0
+    manifest, instance, part = _frame_labels(capture, index, dm)
+    model.set_positives(["blue mug", "handle"])
+    camera = dm.train_dataset.cameras[index: index + 1]
+    with torch.no_grad():
+        outputs = model.get_outputs_for_camera_ray_bundle(camera.generate_rays(camera_indices=0, keep_shape=True))
+    mug = outputs["relevancy_0"][..., 0]
+    y, x = np.unravel_index(int(mug.argmax()), tuple(mug.shape))
+    blue = {i["instance_id"] for i in manifest["instances"] if i["object_id"] == "blue_mug"}
+    assert instance[y, x] in blue, (y, x, instance[y, x], model.chosen_scales)
+    handle_parts = {p["part_id"] for p in manifest["parts"] if "handle" in p["name"]}
+    handle = outputs["relevancy_1"][..., 0].flatten()
+    top = torch.topk(handle, 20).indices.numpy()
+    on_handle = np.isin(part.reshape(-1)[top], list(handle_parts)).mean()
+    assert on_handle > 0.5, (on_handle, model.chosen_scales)
