@@ -69,6 +69,19 @@ def test_model_renders_and_supervises_language(mugs_capture: Path):
     assert result.relevancy.shape == (5,) and result.scale in (0.02, 0.1)
 
 
+def test_loaded_model_rebuilds_the_same_language_field(mugs_capture: Path):
+    """test_mode="inference" extracts nothing, yet the model gets the same field and loads the weights."""
+    torch.set_num_threads(1)
+    config, dm = _datamanager(mugs_capture, rays=64)
+    kw = dict(scene_box=dm.train_dataset.scene_box, num_train_data=len(dm.train_dataset), device="cpu")
+    trained = config.pipeline.model.setup(metadata=dm.train_dataset.metadata, **kw)
+    loaded_dm = config.pipeline.datamanager.setup(device="cpu", test_mode="inference")
+    assert loaded_dm.features is None
+    loaded = config.pipeline.model.setup(metadata=loaded_dm.train_dataset.metadata, **kw)
+    assert loaded.language_field is not None
+    loaded.load_state_dict(trained.state_dict(), strict=True)
+
+
 def _frame_labels(capture: Path, image_index: int, dm):
     manifest = json.loads((capture / "ground_truth" / "manifest.json").read_text())
     stem = Path(dm.train_dataparser_outputs.image_filenames[image_index]).stem
