@@ -100,8 +100,8 @@ def _frame_labels(capture: Path, image_index: int, dm):
 
 @pytest.fixture(scope="module")
 def trained_mugs(tmp_path_factory: pytest.TempPathFactory):
-    """lerftogo-cpu (oracle features) trained 250 steps on a 25-frame 160x90 Mugs capture; ~15 min on a
-    contended 2-core CPU. Returns (model, datamanager, the chosen view's labels)."""
+    """lerftogo-cpu (oracle features) trained 600 steps of 1024 rays on a 25-frame 160x90 Mugs capture
+    (language from step 100); 4-8 min on 2 cores. At 250 steps of 512 rays neither query was reliable. Returns (model, datamanager, the chosen view's labels)."""
     torch.set_num_threads(2)
     from lerftogo_method.lerftogo_config import lerftogo_cpu_config
     from nerfstudio.utils import writer
@@ -115,9 +115,9 @@ def trained_mugs(tmp_path_factory: pytest.TempPathFactory):
     config.pipeline.datamanager.data = capture
     config.output_dir = tmp_path / "outputs"
     config.vis = "tensorboard"
-    config.max_num_iterations = 250
-    config.pipeline.datamanager.train_num_rays_per_batch = 512
-    config.pipeline.model.schedule.language_start = 60
+    config.max_num_iterations = 600
+    config.pipeline.datamanager.train_num_rays_per_batch = 1024
+    config.pipeline.model.schedule.language_start = 100
     config.steps_per_save = 10_000
     config.steps_per_eval_batch = 10_000
     config.steps_per_eval_image = 10_000
@@ -154,8 +154,6 @@ def test_trained_relevancy_finds_the_blue_mug(trained_mugs):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="250 CPU steps do not resolve handles: measured 0-15% of the top-20 pixels on handles at "
-                          "every query scale, though the oracle targets put 100% there at crops <= 10 px", strict=False)
 def test_trained_relevancy_finds_handles(trained_mugs):
     model, outputs, _, part, _, handle_parts = trained_mugs
     handle = outputs["relevancy_1"][..., 0].flatten()

@@ -36,6 +36,9 @@ def test_cpu_preset_trains_and_reloads(tmp_path: Path):
     config.pipeline.datamanager.data = capture
     config.output_dir = tmp_path / "outputs"
     config.vis = "tensorboard"
+    # A geometry test: the language field (detached from geometry) is tested in test_language_training.py.
+    config.pipeline.datamanager.clip_extractor = None
+    config.pipeline.datamanager.dino_extractor = None
     config.max_num_iterations = 300
     config.steps_per_save = 300
     config.steps_per_eval_batch = 10_000
