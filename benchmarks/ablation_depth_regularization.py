@@ -26,6 +26,8 @@ def train_variant(capture: Path, out: Path, steps: int, ranking: bool, scaling: 
     config.pipeline.datamanager.data = capture
     config.output_dir = out
     config.vis = "tensorboard"
+    config.pipeline.datamanager.clip_extractor = None  # geometry only: the language field never moves geometry
+    config.pipeline.datamanager.dino_extractor = None
     config.max_num_iterations = steps
     config.steps_per_save = 10**9
     config.steps_per_eval_batch = 10**9

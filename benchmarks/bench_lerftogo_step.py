@@ -54,6 +54,9 @@ def main() -> None:
         run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=args.width, height=args.width * 9 // 16, num_frames=30, progress=False))
         ours_cfg = lerftogo_paper_config()
         ours_cfg.pipeline.datamanager.mono_depth = MonoDepthConfig(extractor="oracle-depth")
+        # The geometry comparison with Nerfacto; language on would need OpenCLIP/DINO weights (not offline).
+        ours_cfg.pipeline.datamanager.clip_extractor = None
+        ours_cfg.pipeline.datamanager.dino_extractor = None
         ours_cfg.pipeline.model.schedule.settle_steps = 0  # time the full loss, ranking included
         ours = _trainer(ours_cfg, capture, args.rays, args.device, Path(tmp) / "out")
         stock_cfg = method_configs["nerfacto"]
