@@ -47,13 +47,19 @@ class FloodFillConfig:
     _target: type = field(default_factory=lambda: FloodFill)
     radius: float = 0.006
     """Neighbourhood radius in metres (world frame)."""
-    threshold: float = 0.25
+    threshold: float = 0.75
     """Maximum feature distance to the seed. Absolute, or times the projected features' standard
-    deviation over the cloud when ``relative_threshold`` (the DINO scale depends on the model)."""
+    deviation over the cloud when ``relative_threshold`` (the DINO scale depends on the model). 0.75: on a
+    600-step CPU NeRF of the Mugs scene 0.25 reached only the seed's neighbourhood (the object's rendered
+    DINO spreads about 0.5 of the cloud's deviation), 0.75 half the mug and 1 % table points."""
     relative_threshold: bool = True
     max_distance: Optional[float] = None
     """Optional cap (metres) on the distance from the seed, against leaks along look-alike surfaces."""
     method: Literal["graph", "frontier"] = "graph"
+    seed_feature_radius: float = 0.01
+    """The seed's reference feature is the median of the projected features within this radius (m) of the
+    seed point (0: the seed point's own feature). A NeRF renders a few off-surface points at an object's
+    rim with outlying DINO; one of them as the reference would stop the fill at its first step."""
 
     def setup(
         self,
@@ -108,9 +114,17 @@ class FloodFill:
             return i
         return int(self.tree.query(s.reshape(3))[1])
 
+    def reference_feature(self, seed: int) -> np.ndarray:
+        """The feature the fill compares against: the seed's, or the median around it."""
+        r = self.config.seed_feature_radius
+        if r <= 0:
+            return self.features[seed]
+        near = self.tree.query_ball_point(self.points[seed], r)
+        return np.median(self.features[near], axis=0) if len(near) else self.features[seed]
+
     def eligible(self, seed: int) -> np.ndarray:
-        """Indices whose feature distance to the seed is below the threshold (and within max_distance)."""
-        d = self.features - self.features[seed]
+        """Indices whose feature distance to the reference is below the threshold (and within max_distance)."""
+        d = self.features - self.reference_feature(seed)
         dist2 = np.einsum("nk,nk->n", d, d) if d.shape[1] > 1 else d[:, 0] ** 2
         ok = dist2 < self.threshold**2
         if self.config.max_distance is not None:
@@ -120,15 +134,23 @@ class FloodFill:
         return np.flatnonzero(ok)
 
     def fill(self, seed: Seed) -> Int[np.ndarray, "M"]:
-        """Sorted indices of the points reached from ``seed`` (an index or a 3D position)."""
+        """Sorted indices of the points reached from ``seed`` (an index or a 3D position).
+
+        The fill starts from every eligible point within ``seed_feature_radius`` of the seed, not from the
+        single nearest point: on a noisy cloud that one may be an isolated rim point."""
         s = self.seed_index(seed)
         cand = self.eligible(s)
-        local_seed = int(np.searchsorted(cand, s))
+        starts = {s}
+        if self.config.seed_feature_radius > 0:
+            starts.update(self.tree.query_ball_point(self.points[s], self.config.seed_feature_radius))
+        starts_arr = np.array(sorted(starts), dtype=np.int64)
+        local = np.searchsorted(cand, starts_arr)
+        local = local[(local < len(cand)) & (cand[np.minimum(local, len(cand) - 1)] == starts_arr)]
         sub = self.points[cand]
         if self.config.method == "graph":
-            reached = _component_graph(sub, local_seed, self.config.radius)
+            reached = _component_graph(sub, local, self.config.radius)
         elif self.config.method == "frontier":
-            reached = _component_frontier(sub, local_seed, self.config.radius)
+            reached = _component_frontier(sub, local, self.config.radius)
         else:
             raise ValueError(f"unknown flood-fill method {self.config.method!r}")
         return cand[reached]
@@ -137,23 +159,25 @@ class FloodFill:
         return [self.fill(s) for s in seeds]
 
 
-def _component_graph(points: np.ndarray, seed: int, radius: float) -> np.ndarray:
+def _component_graph(points: np.ndarray, seeds: np.ndarray, radius: float) -> np.ndarray:
+    """Union of the radius-graph components containing any of ``seeds``."""
     n = len(points)
+    seeds = np.atleast_1d(np.asarray(seeds, dtype=np.int64))
     if n == 1:
         return np.zeros(1, dtype=np.int64)
     pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
     if len(pairs) == 0:
-        return np.array([seed], dtype=np.int64)
+        return np.unique(seeds)
     graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
     _, labels = connected_components(graph, directed=False)
-    return np.flatnonzero(labels == labels[seed])
+    return np.flatnonzero(np.isin(labels, labels[seeds]))
 
 
-def _component_frontier(points: np.ndarray, seed: int, radius: float) -> np.ndarray:
+def _component_frontier(points: np.ndarray, seeds: np.ndarray, radius: float) -> np.ndarray:
     tree = cKDTree(points)
     visited = np.zeros(len(points), dtype=bool)
-    visited[seed] = True
-    frontier = np.array([seed])
+    frontier = np.unique(np.atleast_1d(np.asarray(seeds, dtype=np.int64)))
+    visited[frontier] = True
     while len(frontier):
         hits = tree.query_ball_point(points[frontier], r=radius, return_sorted=False)
         nb = np.fromiter(itertools.chain.from_iterable(hits), dtype=np.int64)

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 
 from grasping.grasp_array import DEPTH, HEIGHT, SCORE, WIDTH, check_grasps, rotations, translations, with_scores
 
-__all__ = ["RankedGrasps", "RankingConfig", "grasp_volume_median", "rank_grasps"]
+__all__ = ["RankedGrasps", "RankingConfig", "grasp_volume_median", "points_in_grasp_volumes", "rank_grasps"]
 
 
 @dataclass
@@ -59,19 +59,14 @@ class RankedGrasps:
         }
 
 
-def grasp_volume_median(
-    grasps: Float[np.ndarray, "N 17"],
-    points: Float[np.ndarray, "M 3"],
-    values: Float[np.ndarray, "M"],
-    finger_base: float = 0.02,
-    tree: Optional[cKDTree] = None,
-) -> tuple[Float[np.ndarray, "N"], Int[np.ndarray, "N"]]:
-    """Median of ``values`` over the points inside each grasp's jaw box (0 where none), and the counts."""
+def _volume_hits(
+    grasps: np.ndarray, points: np.ndarray, finger_base: float, tree: Optional[cKDTree]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(grasp row, point index) pairs with the point inside that grasp's jaw box."""
     g = check_grasps(grasps)
     n = len(g)
-    med, cnt = np.zeros(n), np.zeros(n, dtype=np.int64)
     if n == 0 or len(points) == 0:
-        return med, cnt
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     R, t = rotations(g), translations(g)
     half_w, half_h, depth = g[:, WIDTH] / 2, g[:, HEIGHT] / 2, g[:, DEPTH]
     # Ball around each box's centre with the box's half-diagonal: a superset, then the exact box test.
@@ -91,7 +86,38 @@ def grasp_volume_median(
         & (local[:, 0] <= depth[row] + eps)
         & (np.abs(local[:, 2]) <= half_h[row] + eps)
     )
-    row, v = row[inside], np.asarray(values, dtype=np.float64)[idx[inside]]
+    return row[inside], idx[inside]
+
+
+def points_in_grasp_volumes(
+    grasps: Float[np.ndarray, "N 17"],
+    points: Float[np.ndarray, "M 3"],
+    finger_base: float = 0.02,
+    tree: Optional[cKDTree] = None,
+) -> list[Int[np.ndarray, "K"]]:
+    """For each grasp, the indices of ``points`` inside its jaw box (sorted)."""
+    n = len(check_grasps(grasps))
+    row, idx = _volume_hits(grasps, np.asarray(points, dtype=np.float64), finger_base, tree)
+    order = np.lexsort((idx, row))
+    row, idx = row[order], idx[order]
+    bounds = np.searchsorted(row, np.arange(n + 1))
+    return [idx[bounds[i]: bounds[i + 1]] for i in range(n)]
+
+
+def grasp_volume_median(
+    grasps: Float[np.ndarray, "N 17"],
+    points: Float[np.ndarray, "M 3"],
+    values: Float[np.ndarray, "M"],
+    finger_base: float = 0.02,
+    tree: Optional[cKDTree] = None,
+) -> tuple[Float[np.ndarray, "N"], Int[np.ndarray, "N"]]:
+    """Median of ``values`` over the points inside each grasp's jaw box (0 where none), and the counts."""
+    n = len(check_grasps(grasps))
+    med, cnt = np.zeros(n), np.zeros(n, dtype=np.int64)
+    if n == 0 or len(points) == 0:
+        return med, cnt
+    row, idx = _volume_hits(grasps, np.asarray(points, dtype=np.float64), finger_base, tree)
+    v = np.asarray(values, dtype=np.float64)[idx]
     cnt = np.bincount(row, minlength=n)
     order = np.lexsort((v, row))
     v = v[order]

@@ -10,7 +10,9 @@ What differs from Nerfacto, and why:
 * the SparseNeRF local depth-ranking loss against a monocular depth prior, off while poses settle and
   then ramped in (:class:`lerftogo_method.schedule.StagedScheduleConfig`);
 * gradient scaling by squared camera distance with a *metric* reference distance;
-* LPIPS is never downloaded (:mod:`lerftogo_method.lazy_lpips`).
+* LPIPS is never downloaded (:mod:`lerftogo_method.lazy_lpips`);
+* with a language field, a viewer query box (``object; part``) and a stable ``dino_pca`` colour output
+  (:mod:`lerftogo_method.viewer_query`).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from lerftogo_method.gradient_scaling import scale_gradients_by_distance
 from lerftogo_method.hash_encoding import HashEncoding
 from lerftogo_method.lazy_lpips import lpips_without_download
 from lerftogo_method.schedule import StagedScheduleConfig
+from lerftogo_method.viewer_query import StableDinoPca, ViewerQuery
 
 LARGE_HEAD_WIDTH = 128
 CLIP_EMBED_DIM = "clip_embed_dim"  # metadata keys written by LerfTogoDataManager
@@ -118,6 +121,11 @@ class LerfTogoModel(NerfactoModel):
         self._positive_embeds: Optional[Tensor] = None
         self._negative_embeds: Optional[Tensor] = None
         self.chosen_scales: Dict[str, float] = {}
+        self.dino_pca = StableDinoPca()
+        self.viewer_query: Optional[ViewerQuery] = None
+        if self.language_field is not None:  # the viewer collects ViewerElement attributes of the model
+            self.viewer_query = ViewerQuery(self)
+            self.query_box, self.query_button, self.query_status = self.viewer_query.elements
 
     def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
         groups = super().get_param_groups()
@@ -212,6 +220,8 @@ class LerfTogoModel(NerfactoModel):
             best = int(per_scale.reshape(-1, per_scale.shape[-1]).max(dim=0).values.argmax())
             outputs[f"relevancy_{i}"] = per_scale[..., best: best + 1]
             self.chosen_scales[phrase] = float(self.config.query_scales_m[best])
+        if "dino" in outputs:
+            outputs["dino_pca"] = self.dino_pca(outputs["dino"])
         return outputs
 
     # -- schedule -------------------------------------------------------------------------

@@ -99,43 +99,20 @@ def _frame_labels(capture: Path, image_index: int, dm):
 
 
 @pytest.fixture(scope="module")
-def trained_mugs(tmp_path_factory: pytest.TempPathFactory):
-    """lerftogo-cpu (oracle features) trained 600 steps of 1024 rays on a 25-frame 160x90 Mugs capture
-    (language from step 100); 4-8 min on 2 cores. At 250 steps of 512 rays neither query was reliable. Returns (model, datamanager, the chosen view's labels)."""
-    torch.set_num_threads(2)
-    from lerftogo_method.lerftogo_config import lerftogo_cpu_config
-    from nerfstudio.utils import writer
-    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+def mugs_query_view(trained_mugs):
+    """The session's trained Mugs model, loaded from its config.yml as ns-viewer does, rendered on the
+    training view that shows the most handle pixels (the blue mug in view)."""
+    from nerfstudio.utils.eval_utils import eval_setup
 
-    tmp_path = tmp_path_factory.mktemp("language")
-    capture = tmp_path / "mugs"
-    run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=160, height=90, num_frames=25, seed=0, progress=False))
-    config = lerftogo_cpu_config()
-    config.data = capture
-    config.pipeline.datamanager.data = capture
-    config.output_dir = tmp_path / "outputs"
-    config.vis = "tensorboard"
-    config.max_num_iterations = 600
-    config.pipeline.datamanager.train_num_rays_per_batch = 1024
-    config.pipeline.model.schedule.language_start = 100
-    config.steps_per_save = 10_000
-    config.steps_per_eval_batch = 10_000
-    config.steps_per_eval_image = 10_000
-    config.pipeline.model.query_scales_m = (0.02, 0.04, 0.07, 0.1, 0.15, 0.2)
-    config.set_timestamp()
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
-    try:
-        trainer.train()
-    finally:
-        writer.EVENT_WRITERS.clear()
-        writer.EVENT_STORAGE.clear()
-    model, dm = trainer.pipeline.model, trainer.pipeline.datamanager
+    config_path, capture = trained_mugs
+    _, pipeline, _, _ = eval_setup(config_path, test_mode="inference")
+    model, dm = pipeline.model, pipeline.datamanager
     model.eval()
+    # The model reads the query scales from its saved config; the 6-scale grid keeps this render cheap.
+    model.config.query_scales_m = (0.02, 0.04, 0.07, 0.1, 0.15, 0.2)
     manifest = json.loads((capture / "ground_truth" / "manifest.json").read_text())
     blue = {i["instance_id"] for i in manifest["instances"] if i["object_id"] == "blue_mug"}
     handle_parts = {p["part_id"] for p in manifest["parts"] if "handle" in p["name"]}
-    # the training view that shows the most handle pixels, the blue mug in view
     views = [_frame_labels(capture, i, dm) for i in range(len(dm.train_dataset))]
     index = max((i for i, (_, inst, _) in enumerate(views) if np.isin(inst, list(blue)).any()),
                 key=lambda i: np.isin(views[i][2], list(handle_parts)).sum())
@@ -146,16 +123,16 @@ def trained_mugs(tmp_path_factory: pytest.TempPathFactory):
 
 
 @pytest.mark.slow
-def test_trained_relevancy_finds_the_blue_mug(trained_mugs):
-    model, outputs, instance, _, blue, _ = trained_mugs
+def test_trained_relevancy_finds_the_blue_mug(mugs_query_view):
+    model, outputs, instance, _, blue, _ = mugs_query_view
     mug = outputs["relevancy_0"][..., 0]
     y, x = np.unravel_index(int(mug.argmax()), tuple(mug.shape))
     assert instance[y, x] in blue, (y, x, instance[y, x], model.chosen_scales)
 
 
 @pytest.mark.slow
-def test_trained_relevancy_finds_handles(trained_mugs):
-    model, outputs, _, part, _, handle_parts = trained_mugs
+def test_trained_relevancy_finds_handles(mugs_query_view):
+    model, outputs, _, part, _, handle_parts = mugs_query_view
     handle = outputs["relevancy_1"][..., 0].flatten()
     top = torch.topk(handle, 20).indices.numpy()
     on_handle = np.isin(part.reshape(-1)[top], list(handle_parts)).mean()

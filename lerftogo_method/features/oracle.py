@@ -134,6 +134,11 @@ def _scene_labels(manifest_text: str, default_salience: float) -> SceneLabels:
     return SceneLabels(*[tuple(col) for col in zip(*rows)])
 
 
+def scene_labels(manifest_text: str, default_salience: float = 0.8) -> SceneLabels:
+    """The labels of a ground-truth manifest (its JSON text), as the oracle extractors read them."""
+    return _scene_labels(manifest_text, default_salience)
+
+
 def _read_map(path: Path, shape: Tuple[int, int]) -> np.ndarray:
     from PIL import Image
 

@@ -1,0 +1,179 @@
+"""What the language field costs: training s/step with vs without it, and a relevancy render with scale search.
+
+``python -m benchmarks.bench_language_speed [--rays 1024] [--steps 20] [--warmup 5] [--threads 1] [--output out.json]``
+
+One simulated Mugs capture; two ``lerftogo-cpu`` trainers on it at the same rays per batch, one with
+the oracle language field (``oracle-clip`` + ``oracle-dino``, supervised from step 0) and one
+geometry-only. Both run the full geometry loss (the model's step is set past the staged schedule, so
+depth ranking is on) and their iterations are interleaved after a warm-up, so machine noise hits both
+alike; the table gives the median seconds per step and the ratio. Then the language model renders one
+``--render-width`` x ``--render-height`` view (a training camera, intrinsics rescaled) without a query
+and with ``set_positives([--query])``, which adds the CLIP head at every scale of
+``query_scales_m`` and the scale search (best scale per phrase over the view). Feature extraction is
+part of setup and is not timed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, Dict, List
+
+import torch
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _timed(fn: Callable[[], object], device: str) -> float:
+    _sync(device)
+    t0 = time.perf_counter()
+    fn()
+    _sync(device)
+    return time.perf_counter() - t0
+
+
+def _trainer(request):
+    from lerftogo_method.training import trainer_config
+
+    config = trainer_config(request)
+    config.logging.local_writer.enable = False
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    return trainer
+
+
+def _camera_at(cameras, index: int, width: int, height: int):
+    """Training camera ``index`` with its intrinsics rescaled to ``width`` x ``height``."""
+    from nerfstudio.cameras.cameras import Cameras
+
+    cam = cameras[index: index + 1]
+    sx, sy = width / float(cam.width[0, 0]), height / float(cam.height[0, 0])
+    return Cameras(camera_to_worlds=cam.camera_to_worlds, fx=cam.fx * sx, fy=cam.fy * sy, cx=cam.cx * sx,
+                   cy=cam.cy * sy, width=width, height=height, camera_type=cam.camera_type,
+                   distortion_params=cam.distortion_params)
+
+
+def _write_json(path: Path, results: Dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(results, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rays", type=int, default=1024, help="rays per batch, both trainers (lerftogo-cpu: 1024)")
+    parser.add_argument("--steps", type=int, default=20, help="timed steps per trainer")
+    parser.add_argument("--warmup", type=int, default=5, help="untimed steps per trainer first")
+    parser.add_argument("--width", type=int, default=160, help="capture width (height = width * 9 / 16)")
+    parser.add_argument("--frames", type=int, default=20, help="capture frames")
+    parser.add_argument("--render-width", type=int, default=256)
+    parser.add_argument("--render-height", type=int, default=144)
+    parser.add_argument("--render-repeats", type=int, default=1, help="renders of each kind (median reported)")
+    parser.add_argument("--query", default="blue mug")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--output", type=Path, default=None, help="also write the results as JSON here")
+    args = parser.parse_args()
+    if min(args.rays, args.steps, args.width, args.frames, args.render_width, args.render_height, args.render_repeats) <= 0 or args.warmup < 0:
+        parser.error("sizes and counts must be positive (--warmup may be 0)")
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+
+    from lerftogo_method.training import TrainingRequest  # before nerfstudio.utils.writer (see training.py)
+    from nerfstudio.utils import writer
+    from nerfstudio.utils.rich_utils import CONSOLE
+    from rich.table import Table
+
+    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+
+    total = args.warmup + args.steps
+    with tempfile.TemporaryDirectory() as tmp:
+        capture = Path(tmp) / "mugs"
+        CONSOLE.print(f"simulated Mugs capture: {args.frames} frames of {args.width}x{args.width * 9 // 16}")
+        run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=args.width, height=args.width * 9 // 16,
+                                         num_frames=args.frames, seed=args.seed, progress=False))
+        common = dict(data=capture, output_dir=Path(tmp) / "outputs", max_steps=total, rays_per_batch=args.rays,
+                      language_start=0, device=args.device)
+        trainers = {}
+        try:
+            for name, extractors in (("with language", "profile"), ("geometry only", None)):
+                CONSOLE.print(f"setting up the {name} trainer")
+                trainers[name] = _trainer(TrainingRequest(**common, clip_extractor=extractors, dino_extractor=extractors,
+                                                          timestamp=name.replace(" ", "-")))
+            assert trainers["with language"].pipeline.model.language_field is not None
+            assert trainers["geometry only"].pipeline.model.language_field is None
+
+            times: Dict[str, List[float]] = {name: [] for name in trainers}
+            CONSOLE.print(f"training: {args.warmup} warm-up + {args.steps} timed steps each, interleaved")
+            for step in range(total):
+                for name, trainer in trainers.items():
+                    trainer.pipeline.train()
+                    trainer.pipeline.model.step = step + 10_000  # past the staged schedule: full loss, language on
+                    dt = _timed(lambda: trainer.train_iteration(step), args.device)
+                    if step >= args.warmup:
+                        times[name].append(dt)
+
+            model = trainers["with language"].pipeline.model
+            model.eval()
+            cameras = trainers["with language"].pipeline.datamanager.train_dataset.cameras
+            camera = _camera_at(cameras, 0, args.render_width, args.render_height).to(model.device)
+            CONSOLE.print(f"rendering {args.render_width}x{args.render_height}: without a query, then {args.query!r}")
+            model.set_positives([])
+            plain = [_timed(lambda: model.get_outputs_for_camera(camera), args.device) for _ in range(args.render_repeats)]
+            encode_s = _timed(lambda: model.set_positives([args.query]), args.device)
+            outputs: Dict[str, torch.Tensor] = {}
+
+            def render_query() -> None:
+                outputs.update(model.get_outputs_for_camera(camera))
+
+            queried = [_timed(render_query, args.device) for _ in range(args.render_repeats)]
+            assert outputs["relevancy_0"].shape == (args.render_height, args.render_width, 1)
+            chosen = model.chosen_scales[args.query]
+        finally:
+            writer.EVENT_WRITERS.clear()
+            writer.EVENT_STORAGE.clear()
+
+    step_s = {name: statistics.median(v) for name, v in times.items()}
+    ratio = step_s["with language"] / step_s["geometry only"]
+    scales = list(model.config.query_scales_m)
+    render_plain, render_query_s = statistics.median(plain), statistics.median(queried)
+    results = {
+        "device": args.device, "threads": torch.get_num_threads(), "rays_per_batch": args.rays,
+        "timed_steps": args.steps, "warmup_steps": args.warmup,
+        "capture": {"frames": args.frames, "width": args.width, "height": args.width * 9 // 16},
+        "step_s": {"with_language": step_s["with language"], "geometry_only": step_s["geometry only"]},
+        "step_ratio_language_over_geometry": ratio,
+        "render": {"width": args.render_width, "height": args.render_height, "query": args.query,
+                   "num_scales": len(scales), "scale_range_m": [min(scales), max(scales)], "chosen_scale_m": chosen,
+                   "query_samples_per_ray": model.config.query_samples_per_ray,
+                   "text_encode_s": encode_s, "without_query_s": render_plain, "with_query_s": render_query_s},
+    }
+
+    table = Table(title=f"language field cost ({args.device}, {torch.get_num_threads()} threads, {args.rays} rays/step)")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    table.add_row("train s/step, geometry only", f"{step_s['geometry only']:.3f}")
+    table.add_row("train s/step, with language", f"{step_s['with language']:.3f}")
+    table.add_row("ratio with / without", f"{ratio:.2f}x")
+    table.add_row(f"render {args.render_width}x{args.render_height} s, no query", f"{render_plain:.2f}")
+    table.add_row(f"render {args.render_width}x{args.render_height} s, {args.query!r} ({len(scales)} scales)", f"{render_query_s:.2f}")
+    table.add_row("text encoding s (query + negatives)", f"{encode_s:.3f}")
+    table.add_row("chosen scale", f"{chosen * 100:.0f} cm")
+    CONSOLE.print(table)
+    if args.output is not None:
+        _write_json(args.output, results)
+        CONSOLE.print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()

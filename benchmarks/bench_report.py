@@ -1,0 +1,170 @@
+"""``report.json`` and ``report.md`` of a ``lerftogo-bench`` run: per-query records -> the paper's tables.
+
+Percentages are over every run query of a variant (skipped suite entries excluded). The three numbers of
+the paper's Table I:
+
+* correct object: the selected grasp lies on the expected object (see :mod:`benchmarks.judging`);
+* correct part: ... and on the expected part;
+* successfully lifted: the grasp was executed in MuJoCo, the held object rose (the execution module's
+  criterion: >= 9.5 cm of the 10 cm lift at its centre of mass, still between both fingers), it is the
+  expected object, and the grasp is on the expected part (the paper: "lifts the correct object using the
+  appropriate subpart"). A query with no executed grasp (nothing feasible, nothing found) is not lifted.
+
+The *selected* grasp is the best-ranked one the motion planner finds feasible (the one executed); when
+none is feasible it is the top-ranked one (``judged`` says which).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional
+
+__all__ = ["PAPER", "VARIANTS", "markdown", "summarize", "write_atomic"]
+
+VARIANTS: Dict[str, str] = {
+    "lerftogo": "LERF-TOGO, human-provided part",
+    "no-object-mask": "(a) no object mask: object x part relevancy over the scene",
+    "geometric-only": "(b) geometric only: the planner's most confident grasp on the object mask",
+    "single-scale": "(c) single-scale language field (ConceptFusion-like)",
+    "llm-part": "LLM-provided part (object and part from the task)",
+}
+"""Variant name -> what it is."""
+
+PAPER: Dict[str, Dict[str, float]] = {
+    "lerftogo": {"correct_object": 96, "correct_part": 82, "lifted": 69},
+    "geometric-only": {"correct_part": 18},
+    "single-scale": {"correct_object": 77, "correct_part": 39},
+    "llm-part": {"correct_object": 96, "correct_part": 71},
+}
+"""The paper's figures (%), real robot and OpenCLIP features; single-scale is its ConceptFusion baseline."""
+
+METRICS = ("correct_object", "correct_part", "lifted")
+METRIC_NAMES = {"correct_object": "Correct object", "correct_part": "Correct part", "lifted": "Successfully lifted"}
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write to a temporary file beside ``path``, then rename: readers never see half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _stats(records: List[Dict[str, Any]]) -> Dict[str, Any]:
+    n = len(records)
+    counts = {
+        "correct_object": sum(r["correct_object"] is True for r in records),
+        "correct_part": sum(r["correct_part"] is True for r in records),
+        "lifted": sum(r["success"] is True for r in records),
+        "lifted_any_object": sum(r["lifted"] is True for r in records),
+        "executed": sum(r["lifted"] is not None for r in records),
+        "errors": sum(r.get("error") is not None for r in records),
+    }
+    pct = {k: (round(100.0 * v / n, 1) if n else None) for k, v in counts.items() if k in METRICS + ("lifted_any_object",)}
+    return {"queries": n, "counts": counts, "percent": pct}
+
+
+def summarize(records: Iterable[Dict[str, Any]], variants: Iterable[str],
+              skipped_variants: Optional[Dict[str, str]] = None) -> Dict[str, Any]:
+    """Per variant: overall and per-scene statistics (counts and percentages)."""
+    records = list(records)
+    out: Dict[str, Any] = {}
+    for v in variants:
+        if skipped_variants and v in skipped_variants:
+            out[v] = {"skipped": skipped_variants[v]}
+            continue
+        mine = [r for r in records if r["variant"] == v]
+        scenes = list(dict.fromkeys(r["scene"] for r in mine))
+        out[v] = {"description": VARIANTS.get(v, v), "overall": _stats(mine),
+                  "per_scene": {s: _stats([r for r in mine if r["scene"] == s]) for s in scenes}}
+        if v in PAPER:
+            out[v]["paper_percent"] = PAPER[v]
+    return out
+
+
+def _pct(stats: Dict[str, Any], metric: str) -> str:
+    p = stats["percent"].get(metric)
+    return "–" if p is None else f"{p:.0f} % ({stats['counts'][metric]}/{stats['queries']})"
+
+
+def _yes(value: Optional[bool]) -> str:
+    return "–" if value is None else ("yes" if value else "no")
+
+
+def markdown(report: Dict[str, Any]) -> str:
+    """The tables of ``report.json`` as Markdown."""
+    h, summary = report["header"], report["summary"]
+    lines = [f"# LERF-TOGO benchmark — suite `{h['suite']}`, field `{h['field']}`", ""]
+    lines += [f"- **Features:** {h['feature_note']}",
+              f"- Feature source: {', '.join(h['feature_source']) or '–'}",
+              f"- Training profile: {h['profile'] or '– (no training: oracle field)'}",
+              f"- Capture: {h['capture']['note']}",
+              f"- Date: {h['date']}; {h['platform']}",
+              f"- Versions: {', '.join(f'{k} {v}' for k, v in h['package_versions'].items())}",
+              f"- Queries: {h['num_queries']} run, {h['num_skipped_queries']} skipped (no counterpart in our scenes)",
+              f"- Resumed (finished in an earlier run, not recomputed): {', '.join(h['resumed_scenes']) or 'none'}", ""]
+    main = summary.get("lerftogo", {})
+    if "overall" in main:
+        lines += ["## Part-oriented grasping (the paper's Table I)", "",
+                  "| | paper (real UR5, OpenCLIP) | ours |", "|---|---|---|"]
+        for m in METRICS:
+            lines.append(f"| {METRIC_NAMES[m]} | {PAPER['lerftogo'][m]} % | {_pct(main['overall'], m)} |")
+        lines += ["", f"Lifted any object (held after the lift, whichever object and part): "
+                      f"{_pct(main['overall'], 'lifted_any_object')}; grasps executed: "
+                      f"{main['overall']['counts']['executed']}/{main['overall']['queries']}.", ""]
+    others = [v for v in summary if v != "lerftogo"]
+    if others:
+        lines += ["## Comparisons and ablations", "",
+                  "| variant | correct object | correct part | successfully lifted | paper (object / part / lifted) |",
+                  "|---|---|---|---|---|"]
+        for v in ["lerftogo"] + others:
+            s = summary.get(v, {})
+            if "skipped" in s:
+                lines.append(f"| {VARIANTS.get(v, v)} | skipped: {s['skipped']} | | | |")
+                continue
+            if "overall" not in s:
+                continue
+            p = PAPER.get(v, {})
+            paper = " / ".join(f"{p[m]} %" if m in p else "–" for m in METRICS) if p else "–"
+            lines.append(f"| {VARIANTS.get(v, v)} | {_pct(s['overall'], 'correct_object')} | "
+                         f"{_pct(s['overall'], 'correct_part')} | {_pct(s['overall'], 'lifted')} | {paper} |")
+        lines += ["", "The paper's single-scale figures are its ConceptFusion comparison (OpenCLIP ViT-H/14 fused "
+                      "point cloud), the closest it reports to our single-scale ablation "
+                      f"({h.get('single_scale_m')} m for every object and part query).", ""]
+    if "overall" in main:
+        lines += ["## Per scene (LERF-TOGO, human-provided part)", "",
+                  "| scene | queries | correct object | correct part | successfully lifted | wall time (s) |",
+                  "|---|---|---|---|---|---|"]
+        for s, st in main["per_scene"].items():
+            t = report["scenes"].get(s, {}).get("timings", {}).get("total_s")
+            lines.append(f"| {s} | {st['queries']} | {_pct(st, 'correct_object')} | {_pct(st, 'correct_part')} | "
+                         f"{_pct(st, 'lifted')} | {'–' if t is None else f'{t:.0f}'} |")
+        lines += ["", "## Per query (LERF-TOGO)", "",
+                  "| scene | query | object | part | lifted | held | score (sem / geom) | note |", "|---|---|---|---|---|---|---|---|"]
+        for r in report["queries"]:
+            if r["variant"] != "lerftogo":
+                continue
+            sel = (r.get("scores") or {}).get("selected") or {}
+            score = f"{sel['semantic']:.2f} / {sel['geometric']:.2f}" if sel else "–"
+            ex = r.get("execution") or {}
+            held = f"{ex.get('object_id')}/{ex.get('part')}" if ex.get("object_id") else "–"
+            note = r.get("error") or (ex.get("reason") if ex else "") or ""
+            if r.get("judged") and r["judged"] != "selected":
+                note = f"{note}; judged the top-ranked grasp (none feasible)".lstrip("; ")
+            lines.append(f"| {r['scene']} | {r['object']}; {r['part']} | {_yes(r['correct_object'])} | "
+                         f"{_yes(r['correct_part'])} | {_yes(r['success'])} | {held} | {score} | {note} |")
+        lines.append("")
+    figures = [(s, info["figure"]) for s, info in report["scenes"].items() if info.get("figure")]
+    if figures:
+        lines += ["## Figures", "", "Top-down view per query: extracted object tinted green, seed cross, chosen grasp thick "
+                                    "(green lifted, orange not lifted, red none feasible), next grasps grey.", ""]
+        lines += [f"![{s}]({f})" for s, f in figures] + [""]
+    return "\n".join(lines)

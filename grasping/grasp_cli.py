@@ -1,0 +1,188 @@
+"""``lerftogo-grasp``: ranked grasps on the part of an object, from a trained model or a simulated scene.
+
+Examples::
+
+    lerftogo-grasp --load-config outputs/mugs/lerftogo-cpu/RUN/config.yml --query "blue mug; handle" --output grasps/
+    lerftogo-grasp --scene-gt outputs/mugs --query "blue mug; handle" --output grasps/
+    lerftogo-grasp --scene-gt outputs/pasta --task "uncork the wine" --output grasps/   # LLM picks object; part
+
+Writes ``grasps.npy`` (N, 17, best first), ``grasps.json`` (query, score parts, timings, provenance),
+``scene_relevancy.ply``, ``object_mask.ply`` and ``top_down.png`` into ``--output``.
+Exit status: 0 with grasps; 1 when the object is not found or no grasp exists; 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Literal, Optional, Sequence, Tuple
+
+import tyro
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from grasping.grasp_query import GraspQueryConfig, NoGraspError
+from grasping.object_extraction import ObjectNotFoundError
+
+__all__ = ["GraspCliArgs", "entrypoint", "main"]
+
+
+@dataclass
+class GraspCliArgs:
+    output: Path
+    """Folder for the results (created; must be empty unless --overwrite)."""
+    load_config: Optional[Path] = None
+    """config.yml of a trained lerftogo model (as written by ns-train)."""
+    scene_gt: Optional[Path] = None
+    """Output folder of lerftogo-sim-capture: query its ground truth (oracle rules, no NeRF)."""
+    query: Optional[str] = None
+    """'object; part', e.g. 'mug; handle'."""
+    task: Optional[str] = None
+    """A task in words ('uncork the wine'): an LLM chooses the object and part (see lerftogo-task)."""
+    objects: Optional[str] = None
+    """Comma-separated object list for --task (default: the scene's objects when it is simulated)."""
+    llm_base_url: Optional[str] = None
+    """OpenAI-compatible API root for --task; unset: $OPENAI_BASE_URL."""
+    llm_model: Optional[str] = None
+    llm_api_key: Optional[str] = None
+    planner: str = "antipodal"
+    """Grasp planner: antipodal (built in) or graspnet (needs graspnet-baseline and its checkpoint)."""
+    semantics: Literal["part", "object-times-part", "geometric"] = "part"
+    """part: the paper's method; object-times-part / geometric: its ablations."""
+    all_instances: bool = False
+    """Extract every instance that matches the object phrase (grasps are planned on the best one)."""
+    semantic_weight: float = 0.95
+    """s = w * semantic + (1 - w) * geometric."""
+    min_relevancy: Optional[float] = None
+    """Best object relevancy below which the object counts as absent (default: the scene's, by feature type)."""
+    top_k: int = 5
+    """Grasps listed on the console."""
+    overwrite: bool = False
+
+
+def _load_scene(args: GraspCliArgs):
+    if (args.load_config is None) == (args.scene_gt is None):
+        raise ValueError("give exactly one of --load-config CONFIG.yml or --scene-gt DIR")
+    if args.load_config is not None:
+        from grasping.nerf_scene import NerfSceneConfig
+
+        return NerfSceneConfig().setup(args.load_config)
+    from grasping.ground_truth_scene import GroundTruthSceneConfig
+
+    return GroundTruthSceneConfig().setup(args.scene_gt)
+
+
+def resolve_query(args: GraspCliArgs, scene_objects: List[str], console: Console) -> Tuple[str, str, Optional[dict]]:
+    """(object, part, llm provenance) from --query or --task."""
+    from grasping.scene import parse_query
+
+    if (args.query is None) == (args.task is None):
+        raise ValueError("give exactly one of --query 'object; part' or --task 'what to do'")
+    if args.query is not None:
+        obj, part = parse_query(args.query)
+        return obj, part, None
+    from grasping.llm_planner import LLMPlannerConfig
+    from grasping.llm_task_cli import split_objects
+
+    objects = split_objects(args.objects) if args.objects else scene_objects
+    if not objects:
+        raise ValueError("--task needs the scene's objects: pass --objects 'a, b, c' (the scene has no manifest)")
+    config = LLMPlannerConfig()
+    if args.llm_base_url:
+        config.base_url = args.llm_base_url
+    if args.llm_model:
+        config.model = args.llm_model
+    if args.llm_api_key:
+        config.api_key = args.llm_api_key
+    planner = config.setup()
+    with console.status(f"asking {config.model} which object and part '{args.task}' needs"):
+        plan = planner.plan(args.task, list(objects))
+    console.print(f"LLM plan: action [bold]{escape(plan.action)}[/bold], query [bold]{escape(plan.query)}[/bold] "
+                  f"({plan.votes['object_part'][(plan.object, plan.part)]}/{plan.num_samples} votes)", highlight=False)
+    return plan.object, plan.part, {"task": args.task, "objects": list(objects), "action": plan.action, "query": plan.query,
+                                    "model": config.model, "num_valid": plan.num_valid, "num_samples": plan.num_samples}
+
+
+def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
+    from grasping.grasp_export import write_grasp_result
+    from grasping.grasp_query import run_grasp_query
+    from grasping.llm_planner import LLMPlannerError
+    from grasping.ranking import RankingConfig
+
+    console = console or Console(width=120)
+    err = Console(width=120, stderr=True)
+
+    def fail(message: str, code: int) -> int:
+        err.print(f"[bold red]error:[/bold red] {escape(message)}", highlight=False, soft_wrap=True)
+        return code
+
+    out = Path(args.output)
+    if out.exists() and not args.overwrite and (not out.is_dir() or any(out.iterdir())):
+        return fail(f"{out} exists and is not empty; pass --overwrite to replace it", 2)
+    if not 0.0 <= args.semantic_weight <= 1.0:
+        return fail(f"--semantic-weight must lie in [0, 1], got {args.semantic_weight}", 2)
+    if args.query is not None:  # a malformed query fails before the (slow) scene is loaded
+        try:
+            from grasping.scene import parse_query
+
+            parse_query(args.query)
+        except ValueError as e:
+            return fail(str(e), 2)
+    t0 = time.perf_counter()
+    try:
+        with console.status("loading the scene"):
+            scene = _load_scene(args)
+        obj, part, llm = resolve_query(args, scene.object_names(), console)
+    except (ValueError, FileNotFoundError) as e:
+        return fail(str(e), 2)
+    except LLMPlannerError as e:
+        return fail(str(e), 1)
+    t_load = time.perf_counter() - t0
+    config = GraspQueryConfig(planner=args.planner, semantics=args.semantics,
+                              ranking=RankingConfig(semantic_weight=args.semantic_weight, geometric_weight=1 - args.semantic_weight))
+    config.extraction.all_instances = args.all_instances
+    config.extraction.min_relevancy = args.min_relevancy
+    console.print(f"scene [bold]{escape(scene.name)}[/bold] ({escape(scene.feature_source)}); query "
+                  f"[bold]{escape(obj)}; {escape(part)}[/bold]", highlight=False)
+    status = console.status("")
+    status.start()
+    try:
+        result = run_grasp_query(scene, obj, part, config, progress=lambda stage: status.update(stage.replace("_", " ")))
+    except (ObjectNotFoundError, NoGraspError) as e:
+        return fail(str(e), 1)
+    except ValueError as e:
+        return fail(str(e), 2)
+    finally:
+        status.stop()
+    result.timings["load_scene_s"] = t_load
+    provenance = {"load_config": str(args.load_config) if args.load_config else None,
+                  "scene_gt": str(args.scene_gt) if args.scene_gt else None, "planner": args.planner, "llm": llm}
+    try:
+        write_grasp_result(result, out, provenance=provenance, overwrite=args.overwrite)
+    except (FileExistsError, OSError) as e:
+        return fail(str(e), 2)
+
+    table = Table(title=f"top {min(args.top_k, len(result.grasps))} of {len(result.grasps)} grasps")
+    for col in ("rank", "score", "semantic", "geometric", "points", "width (mm)", "centre (m)"):
+        table.add_column(col, justify="right")
+    r = result.ranked
+    for i in range(min(args.top_k, len(result.grasps))):
+        g = result.grasps[i]
+        table.add_row(str(i + 1), f"{r.score[i]:.3f}", f"{r.semantic[i]:.3f}", f"{r.geometric[i]:.3f}", str(int(r.num_points[i])),
+                      f"{g[1] * 1000:.0f}", " ".join(f"{x:+.3f}" for x in g[13:16]))
+    console.print(table)
+    stages = ", ".join(f"{k.removesuffix('_s').replace('_', ' ')} {v:.1f} s" for k, v in result.timings.items() if "." not in k)
+    console.print(f"{stages}; written to {out}", highlight=False, soft_wrap=True)
+    return 0
+
+
+def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
+    args = tyro.cli(GraspCliArgs, args=argv, description=__doc__)
+    sys.exit(main(args))
+
+
+if __name__ == "__main__":
+    entrypoint()

@@ -1,0 +1,172 @@
+"""A :class:`~grasping.scene.GraspScene` over a trained ``lerftogo`` model (loaded from its ``config.yml``).
+
+Loading is nerfstudio's ``eval_setup`` (``test_mode="inference"``: no images, no feature extraction);
+the world <-> nerfstudio transform is the dataparser's (``p_ns = scale * (R p + t)``), so everything the
+grasping stage sees stays in world metres. Depth comes from the rendered median depth along each ray,
+turned into world points with the camera's own ray origins and directions, so any camera model the
+dataparser produced works.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+from jaxtyping import Bool, Float
+
+from grasping.scene import PointRelevancy, SceneView, VirtualCamera, relevancy_scale_search
+
+__all__ = ["NerfScene", "NerfSceneConfig"]
+
+
+@dataclass
+class NerfSceneConfig:
+    _target: type = field(default_factory=lambda: NerfScene)
+    accumulation_threshold: float = 0.5
+    """Pixels whose rendered opacity is below this hit nothing."""
+    eval_num_rays_per_chunk: Optional[int] = None
+    """Rays per forward pass when rendering (the model's own setting when None)."""
+    query_scales: Optional[Tuple[float, ...]] = None
+    """Scales (m) to search; the model's ``query_scales_m`` when None."""
+    relevancy_floor: Optional[float] = None
+    """Absent-phrase threshold; None: 0.8 for oracle-clip features (its encoder saturates), 0.5 otherwise."""
+    workspace_half_extent: Tuple[float, float] = (0.35, 0.35)
+    """Default grasping box around the capture's centre (x, y half sizes, metres)."""
+    workspace_height: Tuple[float, float] = (-0.01, 0.35)
+
+    def setup(self, config_path: Path) -> "NerfScene":
+        return self._target(self, Path(config_path))
+
+
+class NerfScene:
+    """A trained model behind the :class:`~grasping.scene.GraspScene` interface."""
+
+    def __init__(self, config: NerfSceneConfig, config_path: Path) -> None:
+        import lerftogo_method.lerftogo_config  # noqa: F401  (registers our classes with torch.load first)
+        from nerfstudio.utils.eval_utils import eval_setup
+
+        if not Path(config_path).is_file():
+            raise FileNotFoundError(f"no trained model config at {config_path}: pass the config.yml that ns-train wrote")
+        self.config = config
+        self.config_path = Path(config_path)
+        self.trainer_config, self.pipeline, self.checkpoint, self.step = eval_setup(
+            self.config_path, eval_num_rays_per_chunk=config.eval_num_rays_per_chunk, test_mode="inference")
+        self.model = self.pipeline.model
+        self.model.eval()
+        if getattr(self.model, "language_field", None) is None:
+            raise ValueError(f"the model at {config_path} was trained without a language field (no CLIP features): "
+                             f"retrain with --pipeline.datamanager.clip-extractor set")
+        self.device = self.model.device
+        outputs = self.pipeline.datamanager.train_dataparser_outputs
+        T = outputs.dataparser_transform.detach().cpu().numpy().astype(np.float64)  # (3, 4)
+        self._R, self._t, self._s = T[:3, :3], T[:3, 3], float(outputs.dataparser_scale)
+        self._train_cameras = self.pipeline.datamanager.train_dataset.cameras if hasattr(self.pipeline.datamanager, "train_dataset") \
+            else outputs.cameras
+        self.data_dir = Path(self.trainer_config.data or self.trainer_config.pipeline.datamanager.data or ".")
+        dm = self.trainer_config.pipeline.datamanager
+        self.name = self.data_dir.name
+        self.feature_source = f"{getattr(dm, 'clip_extractor', '?')} + {getattr(dm, 'dino_extractor', '?')}"
+        self.query_scales = tuple(config.query_scales or self.model.config.query_scales_m)
+        oracle = str(getattr(dm, "clip_extractor", "")).startswith("oracle")
+        self.relevancy_floor = config.relevancy_floor if config.relevancy_floor is not None else (0.8 if oracle else 0.5)
+
+    # -- frames -------------------------------------------------------------------------------
+    def world_to_nerf(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, "N 3"]:
+        return self._s * (np.asarray(points, dtype=np.float64) @ self._R.T + self._t)
+
+    def nerf_to_world(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, "N 3"]:
+        return (np.asarray(points, dtype=np.float64) / self._s - self._t) @ self._R
+
+    def _nerf_camera(self, camera: VirtualCamera):
+        from nerfstudio.cameras.cameras import Cameras, CameraType
+
+        c2w = np.asarray(camera.c2w, dtype=np.float64)
+        rot = self._R @ c2w[:3, :3]
+        rot[:, 1:3] *= -1  # OpenCV -> OpenGL
+        pos = self.world_to_nerf(c2w[None, :3, 3])[0]
+        c2w_ns = torch.from_numpy(np.concatenate([rot, pos[:, None]], axis=1)).float()[None]
+        return Cameras(camera_to_worlds=c2w_ns, fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx),
+                       cy=float(camera.cy), width=int(camera.width), height=int(camera.height),
+                       camera_type=CameraType.PERSPECTIVE).to(self.device)
+
+    def training_cameras(self) -> List[VirtualCamera]:
+        cams = self._train_cameras
+        out = []
+        for i in range(len(cams)):
+            c2w_ns = cams.camera_to_worlds[i].detach().cpu().numpy().astype(np.float64)
+            rot = self._R.T @ c2w_ns[:3, :3]
+            rot[:, 1:3] *= -1  # OpenGL -> OpenCV
+            c2w = np.eye(4)
+            c2w[:3, :3], c2w[:3, 3] = rot, self.nerf_to_world(c2w_ns[None, :3, 3])[0]
+            out.append(VirtualCamera(c2w, int(cams.width[i]), int(cams.height[i]), float(cams.fx[i]), float(cams.fy[i]),
+                                     float(cams.cx[i]), float(cams.cy[i])))
+        return out
+
+    def workspace(self) -> Tuple[np.ndarray, np.ndarray]:
+        centre = np.zeros(3)
+        transforms = self.data_dir / "transforms.json"
+        if transforms.is_file():
+            meta = json.loads(transforms.read_text()).get("lerftogo", {})
+            centre = np.asarray(meta.get("trajectory", {}).get("center", centre), dtype=np.float64)
+        hx, hy = self.config.workspace_half_extent
+        lo, hi = self.config.workspace_height
+        return centre + np.array([-hx, -hy, lo]), centre + np.array([hx, hy, hi])
+
+    def object_names(self) -> List[str]:
+        manifest = self.data_dir / "ground_truth" / "manifest.json"
+        if not manifest.is_file():
+            return []
+        m = json.loads(manifest.read_text())
+        return [i["query"] for i in m["instances"] if i.get("kind") not in ("background", "table") and i.get("query")]
+
+    # -- rendering ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def render(self, camera: VirtualCamera, phrases: Sequence[str] = (), with_dino: bool = True) -> SceneView:
+        cams = self._nerf_camera(camera)
+        bundle = cams.generate_rays(camera_indices=0, keep_shape=True)
+        self.model.set_positives(list(phrases))
+        try:
+            out = self.model.get_outputs_for_camera_ray_bundle(bundle)
+        finally:
+            self.model.set_positives([])
+        h, w = camera.height, camera.width
+        depth_ns = out["depth"].reshape(h, w).detach().cpu().numpy().astype(np.float64)
+        origins = bundle.origins.reshape(h, w, 3).detach().cpu().numpy().astype(np.float64)
+        dirs = bundle.directions.reshape(h, w, 3).detach().cpu().numpy().astype(np.float64)
+        points = self.nerf_to_world((origins + dirs * depth_ns[..., None]).reshape(-1, 3)).reshape(h, w, 3)
+        valid = out["accumulation"].reshape(h, w).detach().cpu().numpy() > self.config.accumulation_threshold
+        depth = (points - camera.position) @ camera.c2w[:3, 2]
+        depth = np.where(valid, depth, 0.0)
+        rgb = out["rgb"].reshape(h, w, 3).detach().cpu().numpy().clip(0, 1).astype(np.float32)
+        dino = out["dino"].reshape(h, w, -1).detach().cpu().numpy().astype(np.float32) if with_dino and "dino" in out else None
+        rel: Dict[str, np.ndarray] = {}
+        for i, phrase in enumerate(phrases):
+            rel[phrase] = out[f"relevancy_scales_{i}"].reshape(h, w, -1).detach().cpu().numpy().astype(np.float32)
+        return SceneView(camera=camera, rgb=rgb, depth=depth, points=points, valid=valid, dino=dino, relevancy=rel,
+                         scales=tuple(self.model.config.query_scales_m))
+
+    # -- features at points -------------------------------------------------------------------
+    def _points_tensor(self, points: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(self.world_to_nerf(points)).float().to(self.device)
+
+    @torch.no_grad()
+    def dino_at(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, "N C"]:
+        out = []
+        for chunk in np.array_split(np.asarray(points).reshape(-1, 3), max(1, len(points) // 65536 + 1)):
+            out.append(self.model.language_at_points(self._points_tensor(chunk), self.query_scales[0])[1].cpu().numpy())
+        return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 128), np.float32)
+
+    @torch.no_grad()
+    def relevancy_at(self, points: Float[np.ndarray, "N 3"], phrase: str, mask: Optional[Bool[np.ndarray, "N"]] = None,
+                     scales: Optional[Sequence[float]] = None) -> PointRelevancy:
+        scales = tuple(scales or self.query_scales)
+        pts = self._points_tensor(np.asarray(points).reshape(-1, 3))
+        per_scale = []
+        for s in scales:
+            res = self.model.point_relevancy(pts, phrase, scales=[s])
+            per_scale.append(res.relevancy.detach().cpu().numpy())
+        return relevancy_scale_search(np.stack(per_scale, axis=1), scales, mask)

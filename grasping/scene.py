@@ -1,0 +1,157 @@
+"""The scene interface the grasping stage works against, and the virtual cameras it renders.
+
+Two implementations: :class:`grasping.nerf_scene.NerfScene` (a trained ``lerftogo`` model loaded from its
+``config.yml``) and :class:`grasping.ground_truth_scene.GroundTruthScene` (the meshes and manifest of a
+simulated capture, with the oracle extractors' rules applied in 3D), so that object extraction, part
+queries and grasp ranking can run, be tested and be benchmarked without training a NeRF.
+
+Everything crossing this interface is in the **world frame, metres** (z up, origin at the table-top
+centre). A scene knows its own transform to whatever frame it computes in (nerfstudio's normalised
+frame for a NeRF) and converts at the boundary.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Protocol, Sequence, Tuple, runtime_checkable
+
+import numpy as np
+from jaxtyping import Bool, Float
+
+__all__ = ["GraspScene", "PointRelevancy", "SceneView", "VirtualCamera", "parse_query", "relevancy_scale_search"]
+
+
+@dataclass(frozen=True)
+class VirtualCamera:
+    """A pinhole camera: ``c2w`` is camera-to-world in the OpenCV convention (x right, y down, z forward)."""
+
+    c2w: Float[np.ndarray, "4 4"]
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def from_fov(cls, c2w: np.ndarray, width: int, height: int, vertical_fov_deg: float) -> "VirtualCamera":
+        f = 0.5 * height / math.tan(math.radians(vertical_fov_deg) / 2)
+        return cls(np.asarray(c2w, dtype=np.float64), int(width), int(height), f, f, width / 2.0, height / 2.0)
+
+    def scaled(self, factor: float) -> "VirtualCamera":
+        """The same view at ``factor`` times the resolution."""
+        w, h = max(1, int(round(self.width * factor))), max(1, int(round(self.height * factor)))
+        sx, sy = w / self.width, h / self.height
+        return VirtualCamera(self.c2w, w, h, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
+
+    def pixel_directions(self) -> Float[np.ndarray, "H W 3"]:
+        """World-frame ray directions through pixel centres, scaled so that their camera-z component is 1."""
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        d_cam = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], axis=-1)
+        return d_cam @ self.c2w[:3, :3].T
+
+    @property
+    def position(self) -> Float[np.ndarray, "3"]:
+        return self.c2w[:3, 3].copy()
+
+
+@dataclass
+class SceneView:
+    """What a scene renders for one camera. Pixels with ``valid`` False hit nothing."""
+
+    camera: VirtualCamera
+    rgb: Float[np.ndarray, "H W 3"]
+    """Colours in [0, 1]."""
+    depth: Float[np.ndarray, "H W"]
+    """z-depth in metres along the camera's optical axis (0 where invalid)."""
+    points: Float[np.ndarray, "H W 3"]
+    """World positions of the surface seen at each pixel."""
+    valid: Bool[np.ndarray, "H W"]
+    dino: Optional[Float[np.ndarray, "H W C"]] = None
+    relevancy: Dict[str, Float[np.ndarray, "H W S"]] = field(default_factory=dict)
+    """Per phrase: relevancy at each scale of ``scales`` (the caller runs the scale search, with a mask)."""
+    scales: Tuple[float, ...] = ()
+
+
+@dataclass
+class PointRelevancy:
+    """A phrase's relevancy at 3D points after the scale search."""
+
+    relevancy: Float[np.ndarray, "N"]
+    scale: float
+    """Chosen scale in metres."""
+    activation: float
+    """Maximum relevancy over the considered points at that scale."""
+    per_scale_activation: Float[np.ndarray, "S"]
+
+
+@runtime_checkable
+class GraspScene(Protocol):
+    """A queryable 3D scene: rendering, features at points, and the views it was captured from."""
+
+    name: str
+    feature_source: str
+    """Which feature extractors stand behind the relevancy (e.g. ``"oracle-clip + oracle-dino"``,
+    ``"openclip + dino"``): reports must say whether a result is a CLIP one."""
+    query_scales: Tuple[float, ...]
+    """Scales (metres) searched by default."""
+    relevancy_floor: float
+    """Best relevancy below which a phrase counts as absent. Feature-dependent: LERF's relevancy is 0.5 where
+    a phrase is no closer than the canonical negatives, CLIP puts present objects at ~0.55-0.75, while the
+    oracle's sentence encoder saturates (present objects >= 0.99, absent ones measured 0.34-0.61)."""
+
+    def render(self, camera: VirtualCamera, phrases: Sequence[str] = (), with_dino: bool = True) -> SceneView:
+        """RGB, depth, world points, DINO and per-scale relevancy of ``phrases`` for one camera."""
+        ...
+
+    def dino_at(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, "N C"]:
+        """DINO features at world points."""
+        ...
+
+    def relevancy_at(
+        self,
+        points: Float[np.ndarray, "N 3"],
+        phrase: str,
+        mask: Optional[Bool[np.ndarray, "N"]] = None,
+        scales: Optional[Sequence[float]] = None,
+    ) -> PointRelevancy:
+        """Relevancy of ``phrase`` at world points; the scale search considers only ``mask``'s points."""
+        ...
+
+    def training_cameras(self) -> List[VirtualCamera]:
+        """The cameras the scene was captured (and trained) from."""
+        ...
+
+    def workspace(self) -> Tuple[Float[np.ndarray, "3"], Float[np.ndarray, "3"]]:
+        """Default world box (lower, upper) for grasping: the table top and what stands on it."""
+        ...
+
+    def object_names(self) -> List[str]:
+        """Names of the objects in the scene when known (simulated scenes), else an empty list."""
+        ...
+
+
+def parse_query(query: str) -> Tuple[str, str]:
+    """``"mug; handle"`` -> ``("mug", "handle")``. The grasping stage needs both halves."""
+    if not isinstance(query, str) or ";" not in query:
+        raise ValueError(f"the query {query!r} has no part: write it as 'object; part', e.g. 'mug; handle'")
+    obj, part = (s.strip() for s in query.split(";", 1))
+    if not obj or not part or ";" in part:
+        raise ValueError(f"the query {query!r} must be exactly 'object; part' with both halves non-empty")
+    return obj, part
+
+
+def relevancy_scale_search(per_scale: Float[np.ndarray, "N S"], scales: Sequence[float],
+                           mask: Optional[Bool[np.ndarray, "N"]] = None) -> PointRelevancy:
+    """Keep the scale whose maximum relevancy over ``mask`` (or all) is highest (LERF's scale search)."""
+    r = np.asarray(per_scale, dtype=np.float64)
+    if r.ndim != 2 or r.shape[1] != len(scales) or len(scales) == 0:
+        raise ValueError(f"per-scale relevancy of shape {r.shape} does not match {len(scales)} scales")
+    considered = r if mask is None else r[np.asarray(mask, dtype=bool)]
+    if len(considered) == 0:
+        raise ValueError("the mask selects no points")
+    act = considered.max(axis=0)
+    best = int(np.argmax(act))
+    return PointRelevancy(relevancy=r[:, best].copy(), scale=float(scales[best]), activation=float(act[best]),
+                          per_scale_activation=act)

@@ -1,0 +1,110 @@
+"""Train ``lerftogo`` from Python (what ``ns-train`` does, without its 10 s of CLI start-up).
+
+The benchmark, the demo and the end-to-end tests train many small models in one process, so they
+need nerfstudio's trainer as a function: set up, train, save ``config.yml`` and the final checkpoint,
+and leave nerfstudio's global event writers clean for the next run.
+
+Profiles:
+
+* ``cpu-fast`` — ``lerftogo-cpu`` (oracle depth prior; ``oracle-clip`` + ``oracle-dino`` unless told
+  otherwise) with 600 steps of 1024 rays: what this project's 2-core machines can afford.
+* ``paper`` — ``lerftogo`` (OpenCLIP ViT-B/16 + DINO ViT-S/8, ZoeDepth, 2k steps of 4096 rays): a GPU
+  job that needs the pretrained weights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+from lerftogo_method.lerftogo_config import lerftogo_cpu_config, lerftogo_paper_config  # before nerfstudio.utils.writer
+
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.utils import writer
+
+Profile = Literal["cpu-fast", "paper"]
+
+
+@dataclass
+class TrainingRequest:
+    data: Path
+    """A nerfstudio dataset (e.g. the output of ``lerftogo-sim-capture``)."""
+    output_dir: Path
+    """nerfstudio's ``--output-dir``: the run lands in ``output_dir/<experiment>/<method>/<timestamp>``."""
+    profile: Profile = "cpu-fast"
+    max_steps: Optional[int] = None
+    """Overrides the profile's step count."""
+    rays_per_batch: Optional[int] = None
+    clip_extractor: Optional[str] = "profile"
+    """``"profile"`` keeps the profile's choice; ``None`` trains geometry only; else an extractor name."""
+    dino_extractor: Optional[str] = "profile"
+    language_start: Optional[int] = None
+    """Step at which the language field starts (the profile's schedule otherwise)."""
+    device: Optional[str] = None
+    """``cpu`` or ``cuda`` (nerfstudio's ``--machine.device-type``); the profile's default otherwise."""
+    experiment_name: Optional[str] = None
+    timestamp: Optional[str] = None
+    """A fixed run name (nerfstudio's timestamp); a fresh timestamp otherwise."""
+
+
+def trainer_config(request: TrainingRequest) -> TrainerConfig:
+    """The nerfstudio ``TrainerConfig`` for a request (not yet run)."""
+    if request.profile == "cpu-fast":
+        config = lerftogo_cpu_config()
+    elif request.profile == "paper":
+        config = lerftogo_paper_config()
+    else:
+        raise ValueError(f"unknown training profile {request.profile!r}; choose 'cpu-fast' or 'paper'")
+    data = Path(request.data)
+    if not (data / "transforms.json").is_file():
+        raise FileNotFoundError(f"{data} is not a nerfstudio dataset (no transforms.json)")
+    config.data = data
+    config.pipeline.datamanager.data = data
+    config.output_dir = Path(request.output_dir)
+    config.vis = "tensorboard"
+    if request.experiment_name:
+        config.experiment_name = request.experiment_name
+    if request.max_steps is not None:
+        config.max_num_iterations = int(request.max_steps)
+    if request.rays_per_batch is not None:
+        config.pipeline.datamanager.train_num_rays_per_batch = int(request.rays_per_batch)
+    dm = config.pipeline.datamanager
+    if request.clip_extractor != "profile":
+        dm.clip_extractor = request.clip_extractor
+    if request.dino_extractor != "profile":
+        dm.dino_extractor = request.dino_extractor
+    if request.language_start is not None:
+        config.pipeline.model.schedule.language_start = int(request.language_start)
+    if request.device is not None:
+        config.machine.device_type = request.device  # type: ignore[assignment]
+    # One checkpoint, at the end; no evaluation passes (they cost whole-image renders on a CPU).
+    config.steps_per_save = config.max_num_iterations
+    config.steps_per_eval_batch = 10**9
+    config.steps_per_eval_image = 10**9
+    config.steps_per_eval_all_images = 10**9
+    if request.timestamp:
+        config.timestamp = request.timestamp
+    else:
+        config.set_timestamp()
+    return config
+
+
+def train(request: TrainingRequest) -> Path:
+    """Train and return the run's ``config.yml`` (the checkpoint is saved beside it)."""
+    config = trainer_config(request)
+    config.save_config()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    try:
+        trainer.train()
+    finally:
+        writer.EVENT_WRITERS.clear()
+        writer.EVENT_STORAGE.clear()
+    return config.get_base_dir() / "config.yml"
+
+
+def find_checkpoint(config_path: Path) -> Optional[Path]:
+    """The newest ``step-*.ckpt`` beside a ``config.yml`` (None if training never finished a save)."""
+    ckpts = sorted((Path(config_path).parent / "nerfstudio_models").glob("step-*.ckpt"))
+    return ckpts[-1] if ckpts else None
