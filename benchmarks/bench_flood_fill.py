@@ -105,7 +105,7 @@ def main(argv: List[str] | None = None) -> Dict[str, float]:
     parser.add_argument("--dims", type=int, default=128)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--method", choices=["graph", "frontier"], default="graph")
-    parser.add_argument("--radius", type=float, default=0.006)
+    parser.add_argument("--radius", type=float, default=0.01)
     parser.add_argument("--target", type=int, default=1, help="label to fill from: 1.. objects, 0 the table (worst case)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

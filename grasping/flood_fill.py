@@ -18,8 +18,10 @@ threshold) and whose edges join eligible points at most ``radius`` apart. Two ex
   iteration, on a KD-tree of the eligible points; it touches only the seed's component, so it wins when
   many far-away points are eligible (e.g. a huge threshold, or the seed on the table).
 
-The radius is metric (the cloud is in world metres); the default 6 mm joins points of a NeRF cloud
-sampled at 1-3 mm but not across the gap between two objects a centimetre apart.
+The radius is metric (the cloud is in world metres). The default 1 cm: at 6 mm the fill from a dust
+brush's bristles never reached its handle across the seam of the simulated mesh, and on a 600-step CPU
+NeRF of the Mugs scene it stopped after 10 points of the mug's rim; the DINO threshold, not the radius,
+keeps neighbouring objects apart.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ class FloodFillConfig:
     """Flood-fill thresholds; ``setup(points, features, projection)`` builds a :class:`FloodFill`."""
 
     _target: type = field(default_factory=lambda: FloodFill)
-    radius: float = 0.006
+    radius: float = 0.01
     """Neighbourhood radius in metres (world frame)."""
     threshold: float = 0.75
     """Maximum feature distance to the seed. Absolute, or times the projected features' standard
@@ -122,9 +124,11 @@ class FloodFill:
         near = self.tree.query_ball_point(self.points[seed], r)
         return np.median(self.features[near], axis=0) if len(near) else self.features[seed]
 
-    def eligible(self, seed: int) -> np.ndarray:
-        """Indices whose feature distance to the reference is below the threshold (and within max_distance)."""
-        d = self.features - self.reference_feature(seed)
+    def eligible(self, seed: int, reference: Optional[np.ndarray] = None) -> np.ndarray:
+        """Indices whose feature distance to the reference (default :meth:`reference_feature`) is below the
+        threshold (and within max_distance)."""
+        ref = self.reference_feature(seed) if reference is None else np.asarray(reference, dtype=np.float32).reshape(-1)
+        d = self.features - ref
         dist2 = np.einsum("nk,nk->n", d, d) if d.shape[1] > 1 else d[:, 0] ** 2
         ok = dist2 < self.threshold**2
         if self.config.max_distance is not None:
@@ -133,13 +137,14 @@ class FloodFill:
         ok[seed] = True
         return np.flatnonzero(ok)
 
-    def fill(self, seed: Seed) -> Int[np.ndarray, "M"]:
+    def fill(self, seed: Seed, reference: Optional[np.ndarray] = None) -> Int[np.ndarray, "M"]:
         """Sorted indices of the points reached from ``seed`` (an index or a 3D position).
 
-        The fill starts from every eligible point within ``seed_feature_radius`` of the seed, not from the
+        ``reference`` is the *projected* feature to compare with (default: the median around the seed). The
+        fill starts from every eligible point within ``seed_feature_radius`` of the seed, not from the
         single nearest point: on a noisy cloud that one may be an isolated rim point."""
         s = self.seed_index(seed)
-        cand = self.eligible(s)
+        cand = self.eligible(s, reference)
         starts = {s}
         if self.config.seed_feature_radius > 0:
             starts.update(self.tree.query_ball_point(self.points[s], self.config.seed_feature_radius))

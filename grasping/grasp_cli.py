@@ -58,6 +58,9 @@ class GraspCliArgs:
     """s = w * semantic + (1 - w) * geometric."""
     min_relevancy: Optional[float] = None
     """Best object relevancy below which the object counts as absent (default: the scene's, by feature type)."""
+    cloud_max_views: int = 0
+    """Training views rendered for the scene cloud (0 = all; on a CPU with a NeRF, 8-16 keeps it to a minute
+    or two, at the cost of missing surfaces only few views see)."""
     top_k: int = 5
     """Grasps listed on the console."""
     overwrite: bool = False
@@ -145,6 +148,7 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
                               ranking=RankingConfig(semantic_weight=args.semantic_weight, geometric_weight=1 - args.semantic_weight))
     config.extraction.all_instances = args.all_instances
     config.extraction.min_relevancy = args.min_relevancy
+    config.cloud.max_views = args.cloud_max_views
     console.print(f"scene [bold]{escape(scene.name)}[/bold] ({escape(scene.feature_source)}); query "
                   f"[bold]{escape(obj)}; {escape(part)}[/bold]", highlight=False)
     status = console.status("")

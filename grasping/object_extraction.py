@@ -7,7 +7,8 @@
 3. Render an object-centric point cloud from ``orbit_views`` cameras spaced over +-``orbit_half_span_deg``
    about the vertical axis through the seed (colour, depth and DINO per point).
 4. Flood-fill from the seed over that cloud, adding neighbours within ``flood_fill.radius`` whose
-   DINO, projected on the top-down view's first component, is close to the seed's.
+   DINO, projected on the top-down view's first ``fill_components`` principal components, is close to
+   the seed's.
 
 All distances are metres in the world frame. When the phrase is not relevant anywhere (best activation
 below ``min_relevancy``) extraction fails with :class:`ObjectNotFoundError`. Several instances (separate
@@ -50,7 +51,11 @@ class ObjectExtractionConfig:
     """(width, height) in pixels."""
     top_down_fov_deg: float = 60.0
     """Vertical field of view of the top-down camera."""
-    foreground: ForegroundConfig = field(default_factory=ForegroundConfig)
+    foreground: ForegroundConfig = field(default_factory=lambda: ForegroundConfig(num_components=3))
+    fill_components: int = 3
+    """Principal components of the top-down DINO the flood fill compares. The paper uses the first only;
+    on the simulated Kitchen scene one component put a dust brush's bristles level with the table (the
+    fill from a bristle seed took the table top), three keep them apart."""
     min_relevancy: Optional[float] = None
     """Below this best foreground relevancy the object counts as absent; None: the scene's
     ``relevancy_floor`` (it depends on the features)."""
@@ -140,11 +145,23 @@ def _instance_seeds(relevancy: np.ndarray, fg: np.ndarray, config: ObjectExtract
     return keep[: config.max_instances]
 
 
-def object_centric_cloud(scene: GraspScene, seed: np.ndarray, config: ObjectExtractionConfig):
-    """Points, colours and DINO seen by the orbit cameras within ``object_crop_radius`` of ``seed``."""
+def _seed_dino(dino: np.ndarray, fg: np.ndarray, pix: int) -> np.ndarray:
+    """Median DINO of the foreground pixels in the 3x3 window around flat pixel ``pix``."""
+    h, w = fg.shape
+    y, x = divmod(int(pix), w)
+    ys, xs = slice(max(0, y - 1), min(h, y + 2)), slice(max(0, x - 1), min(w, x + 2))
+    win = dino[ys, xs][fg[ys, xs]]
+    return np.median(win, axis=0)[None] if len(win) else dino[y, x][None]
+
+
+def object_centric_cloud(scene: GraspScene, seed: np.ndarray, config: ObjectExtractionConfig,
+                         top_down: Optional[SceneView] = None):
+    """Points, colours and DINO seen by the orbit cameras (and the top-down view, when given) within
+    ``object_crop_radius`` of ``seed``. The top-down view is where the seed was found: without it a seed
+    on a part the side views cannot see (a brush's bristles under its back) has no cloud around it."""
     pts, cols, feats = [], [], []
-    for cam in orbit_cameras(seed, config):
-        view = scene.render(cam, with_dino=True)
+    views = [scene.render(cam, with_dino=True) for cam in orbit_cameras(seed, config)] + ([top_down] if top_down is not None else [])
+    for view in views:
         m = view.valid & (np.linalg.norm(view.points - seed, axis=-1) <= config.object_crop_radius)
         if view.dino is None:
             raise ValueError(f"scene {scene.name!r} renders no DINO features; object extraction needs them")
@@ -186,12 +203,15 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
     for rank, (pix, value) in enumerate(_instance_seeds(np.where(fg, rel_img, -np.inf), fg, cfg)):
         t1 = time.perf_counter()
         seed = view.points.reshape(-1, 3)[pix].copy()
-        points, colors, dino = object_centric_cloud(scene, seed, cfg)
+        points, colors, dino = object_centric_cloud(scene, seed, cfg, top_down=view)
         if len(points) == 0:
             raise ObjectNotFoundError(f"the orbit views around the seed {seed.round(3).tolist()} for {phrase!r} saw nothing")
         t_orbit = time.perf_counter() - t1
-        fill = cfg.flood_fill.setup(points, dino, projection=lambda f: projection.project(f, num_components=1))
-        idx = fill.fill(seed)
+        fill = cfg.flood_fill.setup(points, dino, projection=lambda f: projection.project(f, num_components=cfg.fill_components))
+        # The reference is the seed pixel's own DINO in the top-down render (median of its foreground 3x3
+        # neighbourhood): the cloud point nearest the seed may be an off-surface rim point of a NeRF, or the
+        # table beside a thin, low part.
+        idx = fill.fill(seed, reference=projection.project(_seed_dino(view.dino, fg, pix), num_components=cfg.fill_components))
         mask = np.zeros(len(points), dtype=bool)
         mask[idx] = True
         t_fill = time.perf_counter() - t1 - t_orbit

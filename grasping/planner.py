@@ -95,7 +95,7 @@ def _to_camera(points: np.ndarray, normals: Optional[np.ndarray], camera_pose: n
 @dataclass
 class AntipodalPlannerConfig:
     _target: type = field(default_factory=lambda: AntipodalPlanner)
-    sampler: AntipodalConfig = field(default_factory=lambda: AntipodalConfig(num_samples=800))
+    sampler: AntipodalConfig = field(default_factory=lambda: AntipodalConfig(num_samples=1500))
     """Per view; the hemisphere multiplies it by the number of views."""
     visibility: Literal["contacts", "cloud", "none"] = "contacts"
     up: Tuple[float, float, float] = (0.0, 0.0, 1.0)

@@ -22,13 +22,17 @@ __all__ = ["SceneCloud", "SceneCloudConfig", "scene_point_cloud"]
 
 @dataclass
 class SceneCloudConfig:
-    max_views: int = 16
-    """Training views rendered (evenly spaced over the capture); 0 = all."""
+    max_views: int = 0
+    """Training views rendered (evenly spaced over the capture); 0 = all: back faces seen by few views (a
+    mug handle turned away from the robot) need every view for an antipodal pair."""
     resolution_scale: Optional[float] = None
     """Render each view at this fraction of its resolution; None: ``pixels_per_view`` decides."""
     pixels_per_view: int = 15_000
     """Views larger than this are rendered downscaled to about this many pixels (smaller ones as they are),
-    so a NeRF cloud costs the same whatever the capture resolution."""
+    so a NeRF cloud costs the same whatever the capture resolution..."""
+    total_pixels: int = 1_000_000
+    """...and to at most this many pixels over all views together (rays are what a NeRF render costs: about
+    8 minutes for 1M rays of the 600-step CPU model on 2 cores; lower ``max_views`` on a CPU)."""
     cleanup: PointCloudConfig = field(default_factory=PointCloudConfig)
     use_scene_workspace: bool = True
     """Crop to the scene's own workspace box (the table and what stands on it) instead of ``cleanup``'s."""
@@ -54,7 +58,8 @@ def scene_point_cloud(scene: GraspScene, config: Optional[SceneCloudConfig] = No
         cams = [cams[i] for i in np.linspace(0, len(cams) - 1, cfg.max_views).round().astype(int)]
     pts, cols, views = [], [], []
     for i, cam in enumerate(cams):
-        factor = cfg.resolution_scale if cfg.resolution_scale is not None else min(1.0, (cfg.pixels_per_view / (cam.width * cam.height)) ** 0.5)
+        budget = min(cfg.pixels_per_view, cfg.total_pixels / len(cams))
+        factor = cfg.resolution_scale if cfg.resolution_scale is not None else min(1.0, (budget / (cam.width * cam.height)) ** 0.5)
         view = scene.render(cam.scaled(factor), with_dino=False)
         m = view.valid
         pts.append(view.points[m])

@@ -1,0 +1,261 @@
+"""The grasping stage end to end: scene interface, ground-truth scene, object extraction, conditional part
+query, grasp ranking, export and ``lerftogo-grasp`` -- judged against the simulated scenes' meshes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Dict, Tuple
+
+import numpy as np
+import pytest
+import torch
+
+from grasping.grasp_array import make_grasps
+from grasping.ranking import grasp_volume_median, points_in_grasp_volumes
+from grasping.scene import VirtualCamera, parse_query, relevancy_scale_search
+
+# The paper's object/part queries (appendix table) for three scenes, with the object id and part name
+# they mean in our simulated scenes.
+PAPER_QUERIES = {
+    "mugs": [("blue mug", "handle", "blue_mug"), ("pink teacup", "handle", "pink_teacup"),
+             ("turquoise mug", "handle", "turquoise_mug"), ("white mug", "handle", "white_mug"),
+             ("black mug", "handle", "black_mug")],
+    "tools": [("measuring tape", "base", "measuring_tape"), ("screwdriver", "handle", "screwdriver"),
+              ("wire cutters", "handle", "wire_cutters"), ("soldering iron", "handle", "soldering_iron"),
+              ("hammer", "handle", "hammer")],
+    "knives": [("bread knife", "handle", "bread_knife"), ("steak knife", "handle", "steak_knife"),
+               ("box cutter", "handle", "box_cutter")],
+}
+
+
+# ------------------------------------------------------------------------------------------- unit tests
+
+
+@pytest.mark.parametrize("text, expected", [("mug; handle", ("mug", "handle")), ("  blue mug ;handle ", ("blue mug", "handle")),
+                                            ("wine; bottle neck", ("wine", "bottle neck"))])
+def test_parse_query(text, expected):
+    assert parse_query(text) == expected
+
+
+@pytest.mark.parametrize("text, message", [("mug", "has no part"), ("mug;", "both halves"), ("; handle", "both halves"),
+                                           ("a; b; c", "exactly")])
+def test_parse_query_rejects_bad_queries(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_query(text)
+
+
+def test_virtual_camera_rays_and_scaling():
+    c2w = np.eye(4)
+    c2w[:3, 3] = [0.1, 0.2, 0.5]
+    cam = VirtualCamera.from_fov(c2w, 64, 48, 60.0)
+    d = cam.pixel_directions()
+    assert d.shape == (48, 64, 3) and np.allclose(d[..., 2], 1.0)
+    assert abs(float(np.degrees(2 * np.arctan(d[:, 0, 1].max() + 0.5 / cam.fy)))) == pytest.approx(60.0, abs=0.1)
+    half = cam.scaled(0.5)
+    assert (half.width, half.height) == (32, 24) and half.fx == pytest.approx(cam.fx / 2)
+    # the centre pixel's ray stays the optical axis
+    assert np.allclose(half.pixel_directions()[12, 16], [(16.5 - 16) / half.fx, (12.5 - 12) / half.fy, 1.0])
+
+
+def test_scale_search_respects_the_mask():
+    per_scale = np.array([[0.9, 0.1], [0.2, 0.8], [0.3, 0.7]])
+    all_points = relevancy_scale_search(per_scale, (0.01, 0.1))
+    assert all_points.scale == 0.01 and all_points.activation == pytest.approx(0.9)
+    masked = relevancy_scale_search(per_scale, (0.01, 0.1), mask=np.array([False, True, True]))
+    assert masked.scale == 0.1 and np.allclose(masked.relevancy, [0.1, 0.8, 0.7])
+    with pytest.raises(ValueError, match="selects no points"):
+        relevancy_scale_search(per_scale, (0.01, 0.1), mask=np.zeros(3, bool))
+
+
+def test_points_in_grasp_volumes_agree_with_the_ranking_counts():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.05, 0.05, (4000, 3))
+    R = np.eye(3)[None].repeat(3, 0)
+    g = make_grasps(scores=1.0, widths=np.array([0.04, 0.02, 0.04]), heights=0.02, depths=0.02, rotations=R,
+                    translations=np.array([[0, 0, 0], [0.02, 0, 0], [1, 1, 1]]))
+    inside = points_in_grasp_volumes(g, pts, finger_base=0.02)
+    _, counts = grasp_volume_median(g, pts, np.zeros(len(pts)), finger_base=0.02)
+    assert [len(i) for i in inside] == counts.tolist() and counts[2] == 0 and counts[0] > counts[1] > 0
+    local = pts[inside[0]]
+    assert np.all(np.abs(local[:, 1]) <= 0.02 + 1e-9) and np.all((local[:, 0] >= -0.02 - 1e-9) & (local[:, 0] <= 0.02 + 1e-9))
+
+
+def test_conditional_part_query_normalises_over_the_object():
+    from grasping.part_query import conditional_part_query
+    from grasping.scene import PointRelevancy
+
+    class Stub:
+        name = "stub"
+
+        def relevancy_at(self, points, phrase, mask=None, scales=None):
+            r = 0.5 + 0.4 * (points[:, 2] > 0.05)  # the "part" is the upper half
+            return PointRelevancy(r, 0.02, float(r.max()), np.array([r.max()]))
+
+    pts = np.stack([np.zeros(10), np.zeros(10), np.linspace(0, 0.1, 10)], axis=1)
+    part = conditional_part_query(Stub(), pts, "handle")
+    assert part.relevancy.min() == 0.0 and part.relevancy.max() == 1.0
+    assert np.all(part.relevancy[pts[:, 2] > 0.05] == 1.0) and np.all(part.relevancy[pts[:, 2] <= 0.05] == 0.0)
+    with pytest.raises(ValueError, match="empty"):
+        conditional_part_query(Stub(), pts, " ")
+
+
+# ----------------------------------------------------------------------------- the ground-truth scenes
+
+
+@pytest.fixture(scope="module")
+def gt_scenes(tmp_path_factory: pytest.TempPathFactory) -> Dict[str, Tuple[object, object]]:
+    """Mugs, Tools and Knives captured along the default trajectory (62 frames) at 160x90 as ground-truth
+    scenes, with their clouds. With 24 frames the far-side handles of the turquoise and black mugs are
+    seen by too few views for an antipodal pair (no grasp at all)."""
+    from grasping.ground_truth_scene import GroundTruthSceneConfig
+    from grasping.scene_cloud import scene_point_cloud
+    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+
+    torch.set_num_threads(2)
+    out = {}
+    root = tmp_path_factory.mktemp("gt_scenes")
+    for name in PAPER_QUERIES:
+        run_sim_capture(SimCaptureConfig(scene=name, output=root / name, width=160, height=90, seed=0, progress=False))
+        scene = GroundTruthSceneConfig().setup(root / name)
+        out[name] = (scene, scene_point_cloud(scene))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene_name, query", [(s, q) for s, qs in PAPER_QUERIES.items() for q in qs],
+                         ids=[f"{s}-{q[0].replace(' ', '_')}-{q[1].replace(' ', '_')}" for s, qs in PAPER_QUERIES.items() for q in qs])
+def test_top_grasp_lies_on_the_queried_part(gt_scenes, scene_name, query):
+    from grasping.grasp_query import run_grasp_query
+
+    obj, part, object_id = query
+    scene, cloud = gt_scenes[scene_name]
+    result = run_grasp_query(scene, obj, part, cloud=cloud)
+    assert result.feature_source.startswith("oracle")
+    # the extracted object is that object (flood fill stopped at its boundary)
+    labels = scene.label_of_points(result.extracted.points)
+    on_object = np.mean([scene.labels.object_ids[k] == object_id for k in labels])
+    assert on_object > 0.95, on_object
+    contents = scene.grasp_contents(result.grasps[:1])[0]
+    assert contents.dominant_object == object_id, contents
+    assert contents.object_fraction[object_id] > 0.5 and contents.part_fraction.get(part, 0.0) > 0.5, contents
+    # the conditional query put its mass on the labelled part
+    is_part = np.array([scene.labels.part_names[k] == part for k in labels])
+    assert result.part.relevancy[is_part].mean() > result.part.relevancy[~is_part].mean() + 0.2
+
+
+@pytest.mark.slow
+def test_absent_object_fails_with_a_clear_message(gt_scenes):
+    from grasping.object_extraction import ObjectNotFoundError, extract_objects
+
+    scene, _ = gt_scenes["tools"]
+    with pytest.raises(ObjectNotFoundError, match="nothing in 'tools' is relevant to 'lollipop'"):
+        extract_objects(scene, "lollipop")
+
+
+@pytest.mark.slow
+def test_all_instances_returns_every_matching_object(gt_scenes):
+    from grasping.object_extraction import ObjectExtractionConfig, extract_objects
+
+    scene, _ = gt_scenes["mugs"]
+    found = extract_objects(scene, "mug", ObjectExtractionConfig(all_instances=True, instance_margin=0.05))
+    ids = [scene.labels.object_ids[np.bincount(scene.label_of_points(o.points)).argmax()] for o in found]
+    assert len(found) >= 3 and len(set(ids)) == len(ids), ids
+    assert [o.seed_relevancy for o in found] == sorted((o.seed_relevancy for o in found), reverse=True)
+    assert len(extract_objects(scene, "mug")) == 1
+
+
+@pytest.mark.slow
+def test_geometric_only_ranks_by_planner_confidence(gt_scenes):
+    from grasping.grasp_query import GraspQueryConfig, run_grasp_query
+
+    scene, cloud = gt_scenes["tools"]
+    result = run_grasp_query(scene, "hammer", "handle", GraspQueryConfig(semantics="geometric"), cloud=cloud)
+    assert np.all(np.diff(result.ranked.geometric) <= 1e-12) and np.allclose(result.ranked.score, result.ranked.geometric)
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+
+
+@pytest.fixture(scope="module")
+def tools_capture(gt_scenes) -> Path:
+    return gt_scenes["tools"][0].capture_dir
+
+
+@pytest.mark.slow
+def test_cli_writes_grasps_clouds_and_provenance(tools_capture: Path, tmp_path: Path):
+    from grasping.grasp_array import load_grasps
+    from grasping.grasp_cli import GraspCliArgs, main
+
+    out = tmp_path / "hammer"
+    assert main(GraspCliArgs(output=out, scene_gt=tools_capture, query="hammer; handle")) == 0
+    grasps, meta = load_grasps(out)
+    assert grasps.shape[1] == 17 and len(grasps) == meta["num_grasps"] > 0
+    assert np.all(np.diff(grasps[:, 0]) <= 1e-12)  # best first
+    assert meta["query"] == "hammer; handle" and meta["feature_source"].startswith("oracle")
+    assert {"score", "semantic", "geometric", "num_points_in_volume"} <= set(meta["scores"])
+    assert {"scene_cloud_s", "object_extraction_s", "part_query_s", "grasp_planning_s"} <= set(meta["timings_s"])
+    for name in ("scene_relevancy.ply", "object_mask.ply", "top_down.png"):
+        assert (out / name).stat().st_size > 0
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left behind
+    assert main(GraspCliArgs(output=out, scene_gt=tools_capture, query="hammer; handle")) == 2  # exists: refuse
+
+
+@pytest.mark.slow
+def test_cli_errors_are_one_sentence_and_leave_nothing(tools_capture: Path, tmp_path: Path, capsys):
+    from grasping.grasp_cli import GraspCliArgs, main
+
+    assert main(GraspCliArgs(output=tmp_path / "a", scene_gt=tools_capture, query="hammer")) == 2
+    assert "has no part" in capsys.readouterr().err
+    assert main(GraspCliArgs(output=tmp_path / "b", scene_gt=tools_capture, query="lollipop; stick")) == 1
+    assert "relevant to 'lollipop'" in capsys.readouterr().err
+    assert main(GraspCliArgs(output=tmp_path / "c", scene_gt=tmp_path, query="hammer; handle")) == 2
+    assert "lerftogo-sim-capture" in capsys.readouterr().err
+    assert main(GraspCliArgs(output=tmp_path / "d", query="hammer; handle")) == 2
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_cli_task_asks_the_llm_for_object_and_part(tools_capture: Path, tmp_path: Path):
+    from test_llm_planner import FakeLLM
+
+    from grasping.grasp_cli import GraspCliArgs, main
+
+    fake = FakeLLM()
+    try:
+        fake.push(*["Basic action: grasp\nSequence: 1. hammer 2. handle"] * 6, "Basic action: grasp\nSequence: 1. hammer 2. head")
+        out = tmp_path / "task"
+        assert main(GraspCliArgs(output=out, scene_gt=tools_capture, task="swing the hammer", llm_base_url=fake.base_url,
+                                 llm_model="fake")) == 0
+    finally:
+        fake.close()
+    meta = json.loads((out / "grasps.json").read_text())
+    assert meta["query"] == "hammer; handle" and meta["provenance"]["llm"]["task"] == "swing the hammer"
+    prompt = fake.requests[0]["json"]["messages"][-1]["content"]
+    assert "hammer" in prompt and "measuring tape" in prompt  # the object list came from the scene manifest
+
+
+# ------------------------------------------------------------------------------- from a trained model
+
+
+@pytest.mark.slow
+def test_grasps_from_a_trained_model(trained_mugs):
+    """The CPU preset with oracle features (the session's 600-step Mugs model): "blue mug; handle"."""
+    from grasping.ground_truth_scene import GroundTruthSceneConfig
+    from grasping.grasp_query import GraspQueryConfig, run_grasp_query
+    from grasping.nerf_scene import NerfSceneConfig
+
+    config_path, capture = trained_mugs
+    scene = NerfSceneConfig().setup(config_path)
+    assert scene.feature_source == "oracle-clip + oracle-dino"
+    config = GraspQueryConfig()
+    config.cloud.max_views = 8
+    config.extraction.top_down_size = (128, 96)
+    config.extraction.orbit_size = (96, 72)
+    result = run_grasp_query(scene, "blue mug", "handle", config)
+    gt = GroundTruthSceneConfig().setup(capture)
+    labels = gt.label_of_points(result.extracted.points)
+    on_blue = np.mean([gt.labels.object_ids[k] == "blue_mug" for k in labels])
+    assert on_blue > 0.8, on_blue
+    best = gt.grasp_contents(result.grasps[:1])[0]
+    assert best.dominant_object == "blue_mug", best
