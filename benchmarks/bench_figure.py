@@ -127,13 +127,31 @@ def scene_figure(panels: Sequence[Image.Image], title: str, config: Optional[Fig
     pw, ph = max(p.width for p in panels), max(p.height for p in panels)
     cols = min(cfg.columns, len(panels))
     rows = (len(panels) + cols - 1) // cols
-    top = cfg.font_size + 14
-    fig = Image.new("RGB", (cols * pw + (cols + 1) * 6, top + rows * (ph + 6)), (10, 10, 10))
-    ImageDraw.Draw(fig).text((8, 6), title, fill=WHITE, font=_font(cfg.font_size + 2))
+    width = cols * pw + (cols + 1) * 6
+    font = _font(cfg.font_size + 2)
+    lines = _wrap(title.split(" | "), font, width - 16)
+    top = len(lines) * (cfg.font_size + 6) + 10
+    fig = Image.new("RGB", (width, top + rows * (ph + 6)), (10, 10, 10))
+    draw = ImageDraw.Draw(fig)
+    for k, line in enumerate(lines):
+        draw.text((8, 6 + k * (cfg.font_size + 6)), line, fill=WHITE, font=font)
     for k, p in enumerate(panels):
         r, c = divmod(k, cols)
         fig.paste(p, (6 + c * (pw + 6), top + r * (ph + 6)))
     return fig
+
+
+def _wrap(pieces: Sequence[str], font, width: int) -> List[str]:
+    """Join ``pieces`` with " | " into as few lines as fit ``width`` pixels."""
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    lines: List[str] = []
+    for piece in pieces:
+        joined = f"{lines[-1]} | {piece}" if lines else piece
+        if lines and measure.textlength(joined, font=font) <= width:
+            lines[-1] = joined
+        else:
+            lines.append(piece)
+    return lines
 
 
 def png_bytes(image: Image.Image) -> bytes:

@@ -107,8 +107,11 @@ def markdown(report: Dict[str, Any]) -> str:
               f"- Feature source: {', '.join(h['feature_source']) or '–'}",
               f"- Training profile: {h['profile'] or '– (no training: oracle field)'}",
               f"- Capture: {h['capture']['note']}",
+              f"- Motion planning (feasibility) against: {h.get('feasibility_points', 'scene-cloud')}",
               f"- Date: {h['date']}; {h['platform']}",
               f"- Versions: {', '.join(f'{k} {v}' for k, v in h['package_versions'].items())}",
+              f"- Code: commit {(h.get('code') or {}).get('git_commit') or 'unknown'}"
+              f"{' + ' + str(len(h['code']['modified_files'])) + ' modified files' if (h.get('code') or {}).get('modified_files') else ''}",
               f"- Queries: {h['num_queries']} run, {h['num_skipped_queries']} skipped (no counterpart in our scenes)",
               f"- Resumed (finished in an earlier run, not recomputed): {', '.join(h['resumed_scenes']) or 'none'}", ""]
     main = summary.get("lerftogo", {})
@@ -141,12 +144,28 @@ def markdown(report: Dict[str, Any]) -> str:
                       f"({h.get('single_scale_m')} m for every object and part query).", ""]
     if "overall" in main:
         lines += ["## Per scene (LERF-TOGO, human-provided part)", "",
-                  "| scene | queries | correct object | correct part | successfully lifted | wall time (s) |",
+                  "| scene | queries | correct object | correct part | successfully lifted | wall time (s): total "
+                  "(capture / training / scene cloud / all variants' queries) |",
                   "|---|---|---|---|---|---|"]
         for s, st in main["per_scene"].items():
-            t = report["scenes"].get(s, {}).get("timings", {}).get("total_s")
+            t = report["scenes"].get(s, {}).get("timings", {})
+
+            def sec(key: str) -> str:
+                return "–" if t.get(key) is None else f"{t[key]:.0f}"
+
+            wall = f"{sec('total_s')} ({sec('capture_s')} / {sec('training_s')} / {sec('scene_cloud_s')} / {sec('queries_s')})"
             lines.append(f"| {s} | {st['queries']} | {_pct(st, 'correct_object')} | {_pct(st, 'correct_part')} | "
-                         f"{_pct(st, 'lifted')} | {'–' if t is None else f'{t:.0f}'} |")
+                         f"{_pct(st, 'lifted')} | {wall} |")
+        ran = [v for v in summary if "overall" in summary[v]]
+        if len(ran) > 1:
+            lines += ["", "Per scene and variant (counts: correct object / correct part / successfully lifted, of queries):", "",
+                      "| scene | " + " | ".join(ran) + " |", "|---" * (len(ran) + 1) + "|"]
+            for s in main["per_scene"]:
+                cells = []
+                for v in ran:
+                    st = summary[v]["per_scene"].get(s)
+                    cells.append("–" if st is None else " / ".join(str(st["counts"][m]) for m in METRICS) + f" of {st['queries']}")
+                lines.append(f"| {s} | " + " | ".join(cells) + " |")
         lines += ["", "## Per query (LERF-TOGO)", "",
                   "| scene | query | object | part | lifted | held | score (sem / geom) | note |", "|---|---|---|---|---|---|---|---|"]
         for r in report["queries"]:

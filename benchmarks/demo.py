@@ -22,7 +22,8 @@ from typing import Any, Dict, Literal, Optional, Tuple
 import tyro
 from rich.console import Console
 
-from benchmarks.lerftogo_bench import MAIN_VARIANT, BenchConfig, BenchError, CaptureSettings, make_plan, run_bench
+from benchmarks.lerftogo_bench import (MAIN_VARIANT, BenchConfig, BenchError, CaptureSettings, make_plan,
+                                       quiet_dependency_warnings, run_bench)
 from benchmarks.suite import BenchQuery, BenchSuite, canonical_part
 from grasping.scene import parse_query
 from robot.sim.scene import Scene, SceneError, load_scene
@@ -45,6 +46,8 @@ class DemoConfig:
     max_steps: Optional[int] = None
     """Override the profile's training steps."""
     capture: CaptureSettings = dataclasses.field(default_factory=CaptureSettings)
+    feasibility_points: Literal["scene-cloud", "meshes"] = "scene-cloud"
+    """What the motion planner checks against: the NeRF's point cloud, or the simulated objects' surfaces."""
     threads: Optional[int] = None
     """torch CPU threads (default: torch's choice)."""
 
@@ -82,8 +85,9 @@ def _summary(report: Dict[str, Any], output: Path, wall: float, console: Console
     if rec.get("error"):
         console.print(f"query '{rec['object']}; {rec['part']}': [red]{rec['error']}[/red]")
     elif ex is None:
+        why = "; ".join(f"{r} ({n})" for r, n in rec["infeasible"]["reasons"])
         console.print(f"query '{rec['object']}; {rec['part']}': {rec['num_grasps']} grasps, [yellow]none feasible "
-                      f"for the arm[/yellow] (nothing executed)")
+                      f"for the arm[/yellow] against the {report['header']['feasibility_points']} ({why}); nothing executed")
     else:
         lifted = "[green]lifted[/green]" if rec["lifted"] else "[yellow]not lifted[/yellow]"
         touched = ", ".join(f"{o}/{p}" for o, p in ex["touched_parts"]) or "nothing"
@@ -92,10 +96,12 @@ def _summary(report: Dict[str, Any], output: Path, wall: float, console: Console
     if rec["correct_object"] is not None:
         console.print(f"judged on the meshes: correct object {'yes' if rec['correct_object'] else 'no'}, correct part "
                       f"{'yes' if rec['correct_part'] else 'no'} ({rec['judged']} grasp)")
+    reused = {"capture": info.get("reused_capture"), "training": info.get("reused_model"),
+              "scene cloud": info.get("reused_cloud")}
     stages = {"capture": t.get("capture_s"), "training": t.get("training_s"), "scene load": t.get("scene_setup_s"),
               "scene cloud": t.get("scene_cloud_s"), "query": rec["timings"].get("total_s")}
-    console.print("timings: " + ", ".join(f"{k} {v:.0f} s" for k, v in stages.items() if v is not None)
-                  + f"; total {wall:.0f} s")
+    console.print("timings: " + ", ".join(f"{k} {'reused' if reused.get(k) else f'{v:.0f} s'}"
+                                          for k, v in stages.items() if v is not None) + f"; total {wall:.0f} s")
     console.print(f"report: {output / 'report.md'} (and report.json)")
     if info.get("figure"):
         console.print(f"picture: {output / info['figure']}")
@@ -112,7 +118,7 @@ def main(config: DemoConfig, console: Console = CONSOLE) -> int:
                            description=f"lerftogo-demo: '{config.query}' on {scene.name}")
         bench = BenchConfig(suite="demo", output=config.output, field="nerf", profile=config.profile, ablations="none",
                             max_steps=config.max_steps, capture=config.capture, threads=config.threads, llm=False,
-                            resume=False)
+                            resume=False, feasibility_points=config.feasibility_points)
         plan = make_plan(bench, suite)
     except (ValueError, SceneError, BenchError) as err:
         console.print(f"[bold red]error:[/bold red] {err}")
@@ -125,6 +131,7 @@ def main(config: DemoConfig, console: Console = CONSOLE) -> int:
 
 
 def entrypoint() -> None:
+    quiet_dependency_warnings()
     sys.exit(main(tyro.cli(DemoConfig, description=__doc__)))
 
 

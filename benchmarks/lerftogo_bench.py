@@ -3,7 +3,7 @@
 For each scene of a suite (:mod:`benchmarks.suite`)::
 
     simulated capture -> lerftogo training (--field nerf) -> scene cloud -> for each query and variant:
-    object extraction, part query, grasps -> best feasible grasp (UR5 motion planner, scene cloud)
+    object extraction, part query, grasps -> best feasible grasp (UR5 motion planner, from the home pose)
     -> executed in MuJoCo -> judged on the scene's meshes (correct object, correct part, lifted)
 
 ``--field oracle`` skips training and runs the grasping stage on the ground-truth scene (the oracle
@@ -19,9 +19,10 @@ ConceptFusion-like baseline). ``llm-part`` runs when an LLM endpoint is given (`
 7-sample vote (:mod:`grasping.llm_planner`).
 
 Output (``--output DIR``): ``report.json``, ``report.md``, ``figures/<scene>.png``, and per scene
-``scenes/<scene>/`` with the capture, the trained model and ``result.json``. A finished scene (its
-``result.json`` written for the same settings) is skipped on a rerun, so an interrupted run continues
-where it stopped; a crashed scene keeps its capture and trained model.
+``scenes/<scene>/`` with the capture, the trained model, the scene cloud and ``result.json``. A finished
+scene (its ``result.json`` written for the same settings) is skipped on a rerun, so an interrupted run
+continues where it stopped; a crashed scene keeps its capture, trained model and scene cloud. The header
+records the code's commit: a long run keeps the modules it imported even if the working tree changes.
 
 Exit status: 0 when the run finished, 2 on bad input (one sentence, before any work).
 """
@@ -29,12 +30,16 @@ Exit status: 0 when the run finished, 2 on bad input (one sentence, before any w
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import platform
+import re
 import shutil
+import subprocess
 import sys
 import time
+import warnings
 from collections import Counter
 from datetime import datetime, timezone
 from importlib import metadata
@@ -60,6 +65,25 @@ ABLATIONS = ("no-object-mask", "geometric-only", "single-scale")
 MAIN_VARIANT = "lerftogo"
 LLM_VARIANT = "llm-part"
 RESULT_FORMAT = "lerftogo-bench-scene/1"
+
+
+DEPENDENCY_WARNINGS: Tuple[Tuple[str, type], ...] = (
+    ("`torch.jit.script` is deprecated", FutureWarning),
+    ("`torch.cuda.amp.custom_fwd", FutureWarning),
+    ("`torch.cuda.amp.custom_bwd", FutureWarning),
+    ("`torch.cuda.amp.GradScaler", FutureWarning),
+    ("Using a non-tuple sequence for multidimensional indexing is deprecated", UserWarning),
+    ("Converting a tensor with requires_grad=True to a scalar may lead to unexpected behavior", UserWarning),
+    ("This DataLoader will create", UserWarning),
+    ("Detected call of `lr_scheduler.step()` before `optimizer.step()`", UserWarning),
+)
+"""Warnings raised inside nerfstudio and torch on every run, not by this project: silenced in the command-line
+tools (the same exact-prefix filters as pyproject's pytest settings) so the progress output stays readable."""
+
+
+def quiet_dependency_warnings() -> None:
+    for message, category in DEPENDENCY_WARNINGS:
+        warnings.filterwarnings("ignore", message=re.escape(message), category=category)
 
 
 class BenchError(ValueError):
@@ -104,9 +128,15 @@ class BenchConfig:
     max_steps: Optional[int] = None
     """Override the profile's training steps."""
     capture: CaptureSettings = dataclasses.field(default_factory=CaptureSettings)
-    cloud_resolution_scale: float = 1.0
-    """Scene-cloud views are rendered at this fraction of the capture's resolution."""
-    cloud_max_views: int = 16
+    feasibility_points: Literal["scene-cloud", "meshes"] = "scene-cloud"
+    """What the motion planner checks the arm and gripper against: ``scene-cloud``, the point cloud the grasping
+    stage perceives (the paper's robot had nothing else; a NeRF's floaters count as obstacles), or ``meshes``,
+    surface samples of the simulated objects (``lerftogo-sim-execute``'s stand-in for a clean cloud)."""
+    cloud_max_views: Optional[int] = None
+    """Training views the scene cloud is rendered from (0: all); None: the grasping stage's default."""
+    cloud_resolution_scale: Optional[float] = None
+    """Fraction of the capture's resolution the cloud's views are rendered at; None: the grasping stage's
+    default (a pixel budget per view and in all)."""
     judging: JudgingConfig = dataclasses.field(default_factory=JudgingConfig)
     threads: Optional[int] = None
     """torch CPU threads (default: torch's choice)."""
@@ -126,6 +156,8 @@ class RunPlan:
     skipped_variants: Dict[str, str]
     llm: Optional[Any] = None
     """The LLM planner, when the llm-part variant runs."""
+    code: Dict[str, Any] = dataclasses.field(default_factory=lambda: _code_version())
+    """The code the run started with (a long run outlives edits to the working tree)."""
 
 
 # -- input -----------------------------------------------------------------------------------------
@@ -165,7 +197,8 @@ def make_plan(config: BenchConfig, suite: BenchSuite) -> RunPlan:
         raise BenchError("the capture's width, height and number of frames must be positive")
     if not config.single_scale > 0:
         raise BenchError(f"--single-scale must be a positive scale in metres, got {config.single_scale}")
-    if config.cloud_resolution_scale <= 0 or config.cloud_max_views < 0:
+    if (config.cloud_resolution_scale is not None and config.cloud_resolution_scale <= 0) or \
+            (config.cloud_max_views is not None and config.cloud_max_views < 0):
         raise BenchError("--cloud-resolution-scale must be positive and --cloud-max-views non-negative")
     if config.max_steps is not None and config.max_steps < 1:
         raise BenchError(f"--max-steps must be at least 1, got {config.max_steps}")
@@ -214,6 +247,20 @@ def _versions() -> Dict[str, str]:
     return out
 
 
+def _code_version() -> Dict[str, Any]:
+    """The repository's commit and whether the working tree differs from it (results depend on the code)."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        status = subprocess.run(["git", "status", "--porcelain", "--", "benchmarks", "grasping", "lerftogo_method", "robot"],
+                                cwd=root, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return {"git_commit": None}
+    if commit.returncode != 0:
+        return {"git_commit": None}
+    return {"git_commit": commit.stdout.strip(), "modified_files": status.stdout.split("\n")[:-1] if status.stdout else []}
+
+
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
@@ -239,6 +286,7 @@ def scene_key(plan: RunPlan, scene: str) -> Dict[str, Any]:
            "scene": plan.suite.scenes[scene].to_dict(), "queries": [q.to_dict() for q in plan.suite.runnable(scene)],
            "variants": [v for v in plan.variants if v not in plan.skipped_variants],
            "single_scale": c.single_scale, "cloud": [c.cloud_resolution_scale, c.cloud_max_views],
+           "feasibility_points": c.feasibility_points,
            "judging": dataclasses.asdict(c.judging)}
     if c.field == "nerf":
         key.update(profile=c.profile, max_steps=c.max_steps)
@@ -321,7 +369,8 @@ def _plan_summary(plan: Any) -> Dict[str, Any]:
 class SceneRunner:
     """One scene's grasping, planning, execution and judging, with everything built once per scene."""
 
-    def __init__(self, plan: RunPlan, scene: str, capture_dir: Path, model_config: Optional[Path]) -> None:
+    def __init__(self, plan: RunPlan, scene: str, capture_dir: Path, model_config: Optional[Path],
+                 cloud_cache: Optional[Path] = None) -> None:
         from grasping.ground_truth_scene import GroundTruthSceneConfig
         from robot.kinematics import RobotSetup
         from robot.motion_planning import MotionPlannerConfig
@@ -342,11 +391,8 @@ class SceneRunner:
         self.feature_source = self.field_scene.feature_source
         self.feature_extractors = _feature_extractors(self.field_scene, plan.config.field)
 
-        from grasping.scene_cloud import SceneCloudConfig, scene_point_cloud
-
         t = time.perf_counter()
-        self.cloud = scene_point_cloud(self.field_scene, SceneCloudConfig(max_views=plan.config.cloud_max_views,
-                                                                          resolution_scale=plan.config.cloud_resolution_scale))
+        self.cloud, self.reused_cloud = self._scene_cloud(model_config, cloud_cache)
         self.timings["scene_cloud_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -354,11 +400,58 @@ class SceneRunner:
         self.execution = GraspExecutionConfig()
         self.world = build_world(self.sim_scene, self.execution.physics)
         settle(self.world, self.execution.settle_time)
-        self.motion = MotionPlannerConfig().setup(self.cloud.points)
+        if plan.config.feasibility_points == "meshes":
+            from robot.sim.execute_cli import scene_points
+
+            obstacles = scene_points(self.sim_scene)
+        else:
+            obstacles = self.cloud.points
+        self.motion = MotionPlannerConfig().setup(obstacles)
         self.q_start = np.asarray(RobotSetup().home_q, dtype=float)
         self.timings["sim_setup_s"] = time.perf_counter() - t
         self.panels: List[Any] = []
         self.llm_failed: Optional[str] = None
+
+    def _scene_cloud(self, model_config: Optional[Path], cache: Optional[Path]):
+        """The scene cloud, loaded from ``cache`` when it was rendered from the same model with the same settings
+        (a NeRF's takes minutes on a CPU; a re-query of a trained scene should not pay for it again)."""
+        from grasping.scene_cloud import SceneCloud, SceneCloudConfig, scene_point_cloud
+
+        c = self.plan.config
+        if model_config is None:
+            made_from = self.gt.capture_dir / "transforms.json"
+        else:
+            from lerftogo_method.training import find_checkpoint
+
+            made_from = find_checkpoint(model_config)
+        stamp = json.dumps(_jsonable({"source": made_from, "made": made_from.stat().st_mtime_ns, "field": c.field,
+                                      "cloud": [c.cloud_resolution_scale, c.cloud_max_views]}), sort_keys=True)
+        if cache is not None and cache.is_file():
+            with np.load(cache, allow_pickle=False) as z:
+                if str(z["stamp"]) == stamp:
+                    return SceneCloud(z["points"], z["colors"], z["normals"]), True
+        cloud_config = SceneCloudConfig()
+        if c.cloud_max_views is not None:
+            cloud_config.max_views = c.cloud_max_views
+        if c.cloud_resolution_scale is not None:
+            cloud_config.resolution_scale = c.cloud_resolution_scale
+        cloud = scene_point_cloud(self.field_scene, cloud_config)
+        if cache is not None:
+            buf = io.BytesIO()
+            np.savez(buf, points=cloud.points, colors=cloud.colors, normals=cloud.normals, stamp=np.array(stamp))
+            write_atomic(cache, buf.getvalue())
+        return cloud, False
+
+    def _panel_without_grasps(self, rec: Dict[str, Any], grasp_config: Any) -> None:
+        """A figure panel for a query whose object was found but had no grasp: the extraction is run again
+        (the grasp stage's exception does not carry it) so the figure shows what the mask covered."""
+        from grasping.object_extraction import extract_objects
+
+        ex = extract_objects(self.field_scene, rec["object"], grasp_config.extraction)[0]
+        rec["extraction"] = {"seed": ex.seed.tolist(), "seed_relevancy": ex.seed_relevancy, "object_scale_m": ex.scale,
+                             "num_object_points": int(len(ex.points)), "rerun_for_figure": True}
+        caption = [f"{rec['object']}; {rec['part']}", "no grasp on the object mask"]
+        self.panels.append(query_panel(ex.top_down, ex.points, ex.seed, np.zeros((0, 17)), None, "infeasible", caption))
 
     # -- selection and execution --------------------------------------------------------------
     def _select_and_execute(self, grasps: np.ndarray, object_points: Optional[np.ndarray], timings: Dict[str, float]):
@@ -422,12 +515,16 @@ class SceneRunner:
                 rec["timings"]["llm_s"] = time.perf_counter() - t
             rec["llm"] = _plan_summary(llm_plan)
             rec["object"], rec["part"] = llm_plan.object, llm_plan.part
+        grasp_config = _grasp_config(variant, self.plan.config.single_scale)
         try:
-            result = run_grasp_query(self.field_scene, rec["object"], rec["part"],
-                                     _grasp_config(variant, self.plan.config.single_scale), cloud=self.cloud, progress=say)
+            result = run_grasp_query(self.field_scene, rec["object"], rec["part"], grasp_config, cloud=self.cloud,
+                                     progress=say)
         except (ObjectNotFoundError, NoGraspError) as err:
             rec["error"] = f"{type(err).__name__}: {err}"
             rec["timings"]["total_s"] = time.perf_counter() - t_query
+            if variant == MAIN_VARIANT and isinstance(err, NoGraspError):
+                say("object extraction for the figure")
+                self._panel_without_grasps(rec, grasp_config)
             return rec
         rec["timings"].update(result.timings)
         grasps, ranked = result.grasps, result.ranked
@@ -477,7 +574,10 @@ class SceneRunner:
         rec["timings"]["total_s"] = time.perf_counter() - t_query
         if variant == MAIN_VARIANT and ex is not None:
             status = "infeasible" if outcome is None else ("lifted" if outcome.lifted else "not lifted")
-            verdict = (f"object {'yes' if rec['correct_object'] else 'no'} | part {'yes' if rec['correct_part'] else 'no'} | "
+            def word(b: Optional[bool]) -> str:
+                return "-" if b is None else ("yes" if b else "no")
+
+            verdict = (f"object {word(rec['correct_object'])} | part {word(rec['correct_part'])} | "
                        if judged_query else "not judged | ")
             lifted = "- (no feasible grasp)" if outcome is None else ("yes" if rec["success"] else
                                                                       f"no ({outcome.reason})")
@@ -516,7 +616,7 @@ def run_scene(plan: RunPlan, scene: str, progress: Optional[Progress] = None, co
         model_config, reused_model = _train(plan, scene, scene_dir, capture_dir, say)
         timings["training_s"] = time.perf_counter() - t
     say("scene setup")
-    runner = SceneRunner(plan, scene, capture_dir, model_config)
+    runner = SceneRunner(plan, scene, capture_dir, model_config, cloud_cache=scene_dir / "scene_cloud.npz")
     timings.update(runner.timings)
     records = []
     t = time.perf_counter()
@@ -546,6 +646,7 @@ def run_scene(plan: RunPlan, scene: str, progress: Optional[Progress] = None, co
               "capture": str(capture_dir), "reused_capture": reused_capture,
               "model_config": None if model_config is None else str(model_config), "reused_model": reused_model,
               "figure": figure, "timings": timings, "num_cloud_points": int(len(runner.cloud)),
+              "reused_cloud": runner.reused_cloud,
               "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"), "queries": records}
     _write_json(scene_dir / "result.json", result)
     if progress is not None:
@@ -590,7 +691,7 @@ def build_report(plan: RunPlan, results: Dict[str, Dict[str, Any]], resumed: Lis
         "profile": c.profile if c.field == "nerf" else None, "feature_source": sources, "uses_clip": uses_clip,
         "feature_note": note, "feature_extractors": extractors, "variants": plan.variants,
         "skipped_variants": plan.skipped_variants, "single_scale_m": c.single_scale, "capture": cap,
-        "package_versions": _versions(), "platform": f"{platform.platform()}, {os.cpu_count()} CPUs",
+        "feasibility_points": c.feasibility_points, "package_versions": _versions(), "code": plan.code, "platform": f"{platform.platform()}, {os.cpu_count()} CPUs",
         "date": started, "config": dataclasses.asdict(c), "scenes": list(plan.suite.scenes),
         "resumed_scenes": resumed, "num_queries": len(plan.suite.runnable()),
         "num_skipped_queries": len(plan.suite.skipped()),
@@ -599,7 +700,7 @@ def build_report(plan: RunPlan, results: Dict[str, Dict[str, Any]], resumed: Lis
                    "expected part; lifted = executed in MuJoCo, held after the 10 cm lift, expected object and part",
     }
     scenes = {s: {k: results[s].get(k) for k in ("timings", "feature_source", "figure", "model_config", "reused_model",
-                                                 "reused_capture", "num_cloud_points")} for s in results}
+                                                 "reused_capture", "reused_cloud", "num_cloud_points")} for s in results}
     for s in scenes:
         scenes[s]["resumed"] = s in resumed
     return {"header": header, "summary": summarize(records, plan.variants, plan.skipped_variants), "scenes": scenes,
@@ -666,6 +767,7 @@ def main(config: BenchConfig, console: Console = CONSOLE) -> int:
 
 
 def entrypoint() -> None:
+    quiet_dependency_warnings()
     sys.exit(main(tyro.cli(BenchConfig, description=__doc__)))
 
 

@@ -236,3 +236,24 @@ def test_bench_smoke_oracle_report_and_resume(tmp_path: Path, fake_llm: str, mon
     assert result.stat().st_mtime_ns == stamp
     assert second < 0.25 * first
     assert again["queries"] == queries
+
+
+# -- the demo's input (its training path is exercised by the trained-model tests) ------------------
+
+
+def test_demo_maps_its_query_to_the_scene_and_rejects_bad_input(tmp_path: Path) -> None:
+    from benchmarks.demo import DemoConfig, _expectation, main
+    from robot.sim.scene import load_scene
+
+    mugs = load_scene("mugs")
+    assert _expectation(mugs, "blue mug", "handle") == ("blue_mug", "handle")
+    assert _expectation(mugs, "Pink Teacup", "handle") == ("pink_teacup", "handle")
+    assert _expectation(mugs, "mug", "handle") == (None, None)  # four mugs: ambiguous, not judged
+    assert _expectation(mugs, "blue mug", "rim") == ("blue_mug", None)
+    flowers = load_scene("flowers")
+    assert _expectation(flowers, "rose", "plant stem") == ("rose", "stem")
+    for kwargs, message in [({"query": "blue mug handle"}, "has no part"), ({"scene": "no_such_scene"}, "no scene")]:
+        out = io.StringIO()
+        assert main(DemoConfig(output=tmp_path / "demo", **kwargs), Console(file=out, width=400)) == 2
+        assert message in out.getvalue() and len(out.getvalue().strip().splitlines()) == 1
+    assert not (tmp_path / "demo").exists()

@@ -259,3 +259,8 @@ def test_grasps_from_a_trained_model(trained_mugs):
     assert on_blue > 0.8, on_blue
     best = gt.grasp_contents(result.grasps[:1])[0]
     assert best.dominant_object == "blue_mug", best
+    # the conditional part query ranks the handle above the body (measured: 0.74 vs 0.07). The top grasp
+    # itself lands on the body here: the 8-view cloud of this 25-frame 160x90 model holds too little of
+    # the handle for an antipodal pair (see the closing note of issue 5).
+    handle = np.array([gt.labels.part_names[k] == "handle" for k in labels])
+    assert handle.any() and result.part.relevancy[handle].mean() > result.part.relevancy[~handle].mean() + 0.2
