@@ -92,7 +92,7 @@ def _summary(report: Dict[str, Any], output: Path, wall: float, console: Console
         lifted = "[green]lifted[/green]" if rec["lifted"] else "[yellow]not lifted[/yellow]"
         touched = ", ".join(f"{o}/{p}" for o, p in ex["touched_parts"]) or "nothing"
         console.print(f"query '{rec['object']}; {rec['part']}': grasp {rec['selected_index']} of {rec['num_grasps']} "
-                      f"executed: {lifted} — {ex['reason']} (touched {touched})")
+                      f"executed, {lifted}: {ex['reason']} (touched {touched})")
     if rec["correct_object"] is not None:
         console.print(f"judged on the meshes: correct object {'yes' if rec['correct_object'] else 'no'}, correct part "
                       f"{'yes' if rec['correct_part'] else 'no'} ({rec['judged']} grasp)")
