@@ -25,7 +25,6 @@ import numpy as np
 from jaxtyping import Bool, Float
 from scipy.spatial import cKDTree
 
-from grasping.grasp_array import empty_grasps
 from grasping.object_extraction import ExtractedObject, ObjectExtractionConfig, extract_objects
 from grasping.part_query import PartRelevancy, conditional_part_query
 from grasping.planner import make_planner, plan_from_hemisphere
@@ -86,11 +85,6 @@ class GraspQueryResult:
         return self.ranked.grasps
 
 
-def _empty_ranking() -> RankedGrasps:
-    z = np.zeros(0)
-    return RankedGrasps(empty_grasps(), np.zeros(0, np.int64), z, z, z, np.zeros(0, np.int64))
-
-
 def run_grasp_query(
     scene: GraspScene,
     object_phrase: str,
@@ -131,9 +125,9 @@ def run_grasp_query(
             return np.asarray(obj) * np.asarray(part)
         joint = timed("relevancy", relevancies)
         grasps = timed("grasp_planning", lambda: plan(None))
-        ranked = timed("ranking", lambda: rank_grasps(grasps, cloud.points, joint, cfg.ranking)) if len(grasps) else _empty_ranking()
         if len(grasps) == 0:
             raise NoGraspError(f"the planner found no grasp anywhere in {scene.name!r}")
+        ranked = timed("ranking", lambda: rank_grasps(grasps, cloud.points, joint, cfg.ranking))
         return GraspQueryResult(object_phrase, part_phrase, scene.name, scene.feature_source, cfg.semantics, cloud,
                                 np.ones(len(cloud), bool), None, None, joint, ranked, timings)
 
