@@ -10,15 +10,16 @@ with
   red if no grasp was feasible (the top-ranked one is drawn);
 * a caption with the query and the judgement.
 
-A gripper outline is the two fingers (from ``finger_base`` behind the grasp centre to the fingertips at
-``depth``), the palm joining them and a stub back along the approach, projected into the view. Drawn with
+A gripper outline is the robot's gripper (:mod:`robot.hardware.gripper`) open for the grasp: the two
+fingers from the palm's face to the fingertips, the palm's face joining them and a stub back along the
+approach, projected into the view. Drawn with
 PIL only (a pinned dependency), so the benchmark needs no plotting library.
 """
 
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -27,6 +28,7 @@ from PIL import Image, ImageDraw, ImageFont
 from scipy.spatial import cKDTree
 
 from grasping.scene import SceneView, VirtualCamera
+from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
 
 __all__ = ["FigureConfig", "query_panel", "scene_figure", "png_bytes"]
 
@@ -42,7 +44,7 @@ class FigureConfig:
     mask_tint: float = 0.55
     other_grasps: int = 5
     """Next best-ranked grasps drawn thin (0: none)."""
-    finger_base: float = 0.02
+    gripper: ParallelGripper = field(default_factory=lambda: DEFAULT_GRIPPER)
     columns: int = 3
     caption_height: int = 44
     font_size: int = 14
@@ -57,19 +59,20 @@ def _project(camera: VirtualCamera, points: Float[np.ndarray, "N 3"]) -> Tuple[n
     return uv, z > 1e-6
 
 
-def _gripper_segments(row: np.ndarray, finger_base: float) -> List[Tuple[np.ndarray, np.ndarray]]:
+def _gripper_segments(row: np.ndarray, gripper: ParallelGripper) -> List[Tuple[np.ndarray, np.ndarray]]:
     R, t, w, depth = row[4:13].reshape(3, 3), row[13:16], float(row[1]), float(row[3])
     x, y = R[:, 0], R[:, 1]
-    left, right = t + y * w / 2, t - y * w / 2
-    back = -finger_base * x
+    half = gripper.opening(w) / 2
+    left, right = t + y * half, t - y * half
+    back = (depth - gripper.finger_length) * x  # the palm's face
     return [(left + back, left + depth * x), (right + back, right + depth * x), (left + back, right + back),
             (t + back, t + back - 0.05 * x)]
 
 
 def _draw_gripper(draw: ImageDraw.ImageDraw, camera: VirtualCamera, row: np.ndarray, scale: int, color, width: int,
-                  finger_base: float) -> None:
+                  gripper: ParallelGripper) -> None:
     """Fingers and palm at ``width`` pixels, the approach stub thinner."""
-    for k, (a, b) in enumerate(_gripper_segments(row, finger_base)):
+    for k, (a, b) in enumerate(_gripper_segments(row, gripper)):
         uv, front = _project(camera, np.stack([a, b]))
         if front.all():
             draw.line([tuple(uv[0] * scale), tuple(uv[1] * scale)], fill=color, width=width if k < 3 else max(1, width // 2))
@@ -101,10 +104,10 @@ def query_panel(view: SceneView, object_points: Optional[Float[np.ndarray, "M 3"
     grasps = np.asarray(grasps, float).reshape(-1, 17)
     others = [i for i in range(len(grasps)) if i != chosen][: cfg.other_grasps]
     for i in others:
-        _draw_gripper(draw, view.camera, grasps[i], s, GREY, 1, cfg.finger_base)
+        _draw_gripper(draw, view.camera, grasps[i], s, GREY, 1, cfg.gripper)
     if chosen is not None and chosen < len(grasps):
         color = {"lifted": GREEN, "not lifted": ORANGE}.get(status, RED)
-        _draw_gripper(draw, view.camera, grasps[chosen], s, color, 4, cfg.finger_base)
+        _draw_gripper(draw, view.camera, grasps[chosen], s, color, 4, cfg.gripper)
     if seed is not None:
         uv, front = _project(view.camera, np.asarray(seed, float)[None])
         if front[0]:

@@ -50,7 +50,8 @@ def main(argv: List[str] | None = None) -> None:
 
     setup = RobotSetup()
     grasps = random_grasps(args.grasps, np.random.default_rng(args.seed))
-    tcp = [setup.tcp_from_grasp(GraspRow.from_array(g).pose) for g in grasps]
+    rows = [GraspRow.from_array(g) for g in grasps]
+    tcp = [setup.tcp_from_grasp(r.pose, r.depth) for r in rows]
     flange_base = [np.ascontiguousarray(setup.world_to_base(T @ np.linalg.inv(setup.T_flange_tcp))) for T in tcp]
     home = np.array(setup.home_q)
     planner = MotionPlannerConfig(robot=setup).setup()

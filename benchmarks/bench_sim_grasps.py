@@ -80,8 +80,8 @@ def _frame(approach: np.ndarray, closing: np.ndarray) -> np.ndarray:
 
 
 def _palm_hits(pose: GraspPose, object_pts: np.ndarray, config: GraspExecutionConfig, margin: float = 0.003) -> bool:
-    boxes = gripper_boxes(pose.rotation, pose.fingertips(), jaw_opening(pose, config), config.physics.gripper)
-    _, centre, half = boxes[0]  # the palm
+    boxes = gripper_boxes(pose.rotation, pose.fingertips(), jaw_opening(pose, config), config.physics.gripper.geometry)
+    _, centre, half = next(b for b in boxes if b[0] == "palm")
     local = (object_pts - centre) @ pose.rotation
     return bool(np.any(np.all(np.abs(local) < half + margin, axis=1)))
 
@@ -124,7 +124,7 @@ def _loop_grasps(handle_prims: Tuple[Primitive, ...], body_xy: np.ndarray) -> Li
 def _bar_grasps(
     handle_pts: np.ndarray, other_pts: np.ndarray, body_xy: np.ndarray, config: GraspExecutionConfig
 ) -> List[Candidate]:
-    g = config.physics.gripper
+    g = config.physics.gripper.geometry
     xy = handle_pts[:, :2] - handle_pts[:, :2].mean(0)
     axis = np.append(np.linalg.svd(xy, full_matrices=False)[2][0], 0.0)
     if (handle_pts[:, :2].mean(0) - body_xy) @ axis[:2] < 0:
@@ -132,7 +132,7 @@ def _bar_grasps(
     closing = np.cross(UP, axis)
     proj = handle_pts @ axis
     mid, half_len = 0.5 * (proj.min() + proj.max()), 0.5 * (proj.max() - proj.min())
-    pad = g.pad_width / 2
+    pad = g.finger_width / 2
 
     def section(s: float) -> Tuple[np.ndarray, float]:
         near = handle_pts[np.abs(proj - s) < pad]
@@ -145,7 +145,7 @@ def _bar_grasps(
         """No other part inside the slab the open fingers sweep while closing at s."""
         centre, width = section(s)
         rel = other_pts - centre
-        half_open = min(g.max_opening, width + config.open_margin) / 2 + g.finger_thickness
+        half_open = g.opening(width) / 2 + g.finger_thickness
         inside = (np.abs(rel @ axis) < pad + 0.004) & (np.abs(rel @ closing) < half_open)
         return not np.any(inside)
 

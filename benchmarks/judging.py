@@ -33,8 +33,6 @@ def _norm(name: str) -> str:
 class JudgingConfig:
     part_share: float = 0.5
     """Least share of the expected object's points between the jaws that must be on the expected part."""
-    finger_base: float = 0.0
-    """How far behind the grasp centre (m) the judged jaw box starts (0: from the centre to the fingertips)."""
 
 
 @dataclass
@@ -72,7 +70,7 @@ def judge_grasps(gt: GroundTruthScene, grasps: Float[np.ndarray, "N 17"], expect
     grasps = np.asarray(grasps, dtype=np.float64).reshape(-1, 17)
     wanted = _part_names(gt, expect_object, expect_part) if expect_object and expect_part else set()
     out = []
-    for c in gt.grasp_contents(grasps, finger_base=cfg.finger_base):
+    for c in gt.grasp_contents(grasps):
         share = None
         if expect_object is None:
             on_object = on_part = None

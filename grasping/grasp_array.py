@@ -5,10 +5,9 @@ One row is ``[score, width, height, depth, R (9, row-major), t (3), object_id]``
 (ranking, viewer, robot) shares one plain array instead of a class hierarchy.
 
 Gripper frame (graspnetAPI's, metres): rotation columns x = approach (from the palm towards the object),
-y = jaw closing axis, z = finger height; ``t`` = grasp centre. The fingers' inner faces are at
-``y = +-width/2``, the fingers span approach coordinates ``[-finger_base, depth]`` (``finger_base`` =
-0.02 in graspnetAPI), ``height`` thick along z; the palm sits behind, at approach coordinate
-``< -finger_base``.
+y = jaw closing axis, z = finger height; ``t`` = grasp centre (the midpoint of the contacts), ``width`` the
+opening across the contacts, ``depth`` how far the fingertips reach beyond ``t``. The gripper's own shape
+(pads, palm, what the grasp volume is) is :class:`robot.hardware.gripper.ParallelGripper`'s.
 
 Files: ``save_grasps`` writes ``grasps.npy`` and, beside it, ``grasps.json`` (the caller's metadata:
 query, score parts, provenance, plus the layout). Both files are first written completely to temporary

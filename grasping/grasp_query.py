@@ -1,8 +1,9 @@
 """The grasping stage end to end: ``"object; part"`` on a scene -> ranked grasps on that part.
 
 scene cloud (training views) -> object extraction (top-down foreground, seed, orbit cloud, DINO flood
-fill) -> conditional part relevancy on the object -> grasp proposals on the object's part of the scene
-cloud (hemisphere of virtual cameras, NMS) -> ranking ``s = 0.95 sem + 0.05 geom``.
+fill) -> conditional part relevancy on the object -> grasp proposals on the object (:mod:`grasping.proposals`)
+over the scene cloud joined with the object-centric cloud (so a part the training views barely saw, a
+bottle's cork, is still there) -> ranking ``s = 0.95 sem + 0.05 geom``.
 
 ``semantics`` selects the paper's variant or one of its ablations:
 
@@ -27,8 +28,7 @@ from scipy.spatial import cKDTree
 
 from grasping.object_extraction import ExtractedObject, ObjectExtractionConfig, extract_objects
 from grasping.part_query import PartRelevancy, conditional_part_query
-from grasping.planner import make_planner, plan_from_hemisphere
-from grasping.nms import NMSConfig
+from grasping.proposals import proposer_config
 from grasping.ranking import RankedGrasps, RankingConfig, rank_grasps
 from grasping.scene import GraspScene
 from grasping.scene_cloud import SceneCloud, SceneCloudConfig, scene_point_cloud
@@ -39,7 +39,11 @@ Semantics = Literal["part", "object-times-part", "geometric"]
 
 
 class NoGraspError(RuntimeError):
-    """The planner found no grasp on the object."""
+    """The planner found no grasp on the object. ``partial`` holds what the stages before it produced."""
+
+    def __init__(self, message: str, partial: Optional["GraspQueryResult"] = None) -> None:
+        super().__init__(message)
+        self.partial = partial
 
 
 @dataclass
@@ -47,12 +51,8 @@ class GraspQueryConfig:
     extraction: ObjectExtractionConfig = field(default_factory=ObjectExtractionConfig)
     cloud: SceneCloudConfig = field(default_factory=SceneCloudConfig)
     planner: str = "antipodal"
-    """Grasp planner by name (``antipodal``, or ``graspnet`` where installed)."""
+    """Grasp proposer by name (``antipodal``, or ``graspnet`` where installed): :mod:`grasping.proposals`."""
     planner_options: Dict[str, Any] = field(default_factory=dict)
-    hemisphere_radius: float = 0.45
-    hemisphere_views: int = 6
-    hemisphere_elevations_deg: Tuple[float, ...] = (30.0, 60.0)
-    nms: NMSConfig = field(default_factory=NMSConfig)
     object_mask_radius: float = 0.004
     """Scene-cloud points within this distance (m) of an extracted object point are the object's."""
     ranking: RankingConfig = field(default_factory=RankingConfig)
@@ -69,7 +69,7 @@ class GraspQueryResult:
     semantics: str
     cloud: SceneCloud
     object_mask: Bool[np.ndarray, "N"]
-    """Over ``cloud``: the points grasps were sampled on."""
+    """Over ``cloud``: the object's points (the grasps were proposed on these and the object-centric cloud's)."""
     extracted: Optional[ExtractedObject]
     part: Optional[PartRelevancy]
     """Part relevancy on ``extracted.points`` (``"part"`` and ``"geometric"`` semantics)."""
@@ -79,10 +79,26 @@ class GraspQueryResult:
     ranked: RankedGrasps
     timings: Dict[str, float] = field(default_factory=dict)
     instances: List[ExtractedObject] = field(default_factory=list)
+    proposal_cloud: Optional[SceneCloud] = None
+    """The cloud the proposals saw: ``cloud`` joined with the object-centric cloud's points it lacked."""
+    proposal_mask: Optional[Bool[np.ndarray, "P"]] = None
+    """Over ``proposal_cloud``: the object."""
 
     @property
     def grasps(self) -> np.ndarray:
         return self.ranked.grasps
+
+
+def proposal_cloud(cloud: SceneCloud, obj: ExtractedObject, object_mask: Bool[np.ndarray, "N"],
+                   radius: float) -> Tuple[SceneCloud, Bool[np.ndarray, "P"]]:
+    """The scene cloud joined with the object-centric cloud's points that lie farther than ``radius`` from every
+    scene point (what the training views missed), and the object's mask over the result."""
+    d, _ = cKDTree(cloud.points).query(obj.cloud_points, distance_upper_bound=radius)
+    new = ~np.isfinite(d)
+    points = np.concatenate([cloud.points, obj.cloud_points[new]])
+    colors = np.concatenate([cloud.colors, np.asarray(obj.cloud_colors, dtype=cloud.colors.dtype)[new]])
+    normals = np.concatenate([cloud.normals, obj.cloud_normals[new]])
+    return SceneCloud(points, colors, normals), np.concatenate([object_mask, obj.mask[new]])
 
 
 def run_grasp_query(
@@ -92,9 +108,11 @@ def run_grasp_query(
     config: Optional[GraspQueryConfig] = None,
     cloud: Optional[SceneCloud] = None,
     progress: Optional[Callable[[str], None]] = None,
+    part_relevancy_override: Optional[Callable[[Float[np.ndarray, "M 3"]], Float[np.ndarray, "M"]]] = None,
 ) -> GraspQueryResult:
     """Ranked grasps (best first) for the part of the object. ``cloud`` reuses a scene cloud across queries;
-    ``progress(stage)`` is called as each stage starts."""
+    ``progress(stage)`` is called as each stage starts. ``part_relevancy_override(points)`` replaces the part
+    relevancy on the object's points (the benchmark's ground-truth-part variant measures geometry alone)."""
     cfg = config or GraspQueryConfig()
     say = progress or (lambda stage: None)
     scales = None if cfg.single_scale is None else (float(cfg.single_scale),)
@@ -109,14 +127,11 @@ def run_grasp_query(
 
     if cloud is None:
         cloud = timed("scene_cloud", lambda: scene_point_cloud(scene, cfg.cloud))
-    planner = make_planner(cfg.planner, **cfg.planner_options)
+    proposer_cfg = proposer_config(cfg.planner, **cfg.planner_options)
     lo, hi = scene.workspace()
-    centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, max(lo[2], 0.0)])
-
-    def plan(mask: Optional[np.ndarray]):
-        return plan_from_hemisphere(planner, cloud.points, cloud.normals, cloud.colors, centre, radius=cfg.hemisphere_radius,
-                                    num_views=cfg.hemisphere_views, elevations=cfg.hemisphere_elevations_deg, nms=cfg.nms,
-                                    object_mask=mask)
+    if hasattr(proposer_cfg, "hemisphere"):  # view-based planners look at the workspace centre
+        proposer_cfg.hemisphere.center = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, max(float(lo[2]), 0.0))
+    proposer = proposer_cfg.setup()
 
     if cfg.semantics == "object-times-part":
         def relevancies():
@@ -124,12 +139,13 @@ def run_grasp_query(
             part = scene.relevancy_at(cloud.points, part_phrase, scales=scales).relevancy
             return np.asarray(obj) * np.asarray(part)
         joint = timed("relevancy", relevancies)
-        grasps = timed("grasp_planning", lambda: plan(None))
+        grasps = timed("grasp_planning", lambda: proposer.propose(cloud.points, cloud.normals, cloud.colors, None))
+        everything = np.ones(len(cloud), bool)
         if len(grasps) == 0:
             raise NoGraspError(f"the planner found no grasp anywhere in {scene.name!r}")
         ranked = timed("ranking", lambda: rank_grasps(grasps, cloud.points, joint, cfg.ranking))
         return GraspQueryResult(object_phrase, part_phrase, scene.name, scene.feature_source, cfg.semantics, cloud,
-                                np.ones(len(cloud), bool), None, None, joint, ranked, timings)
+                                everything, None, None, joint, ranked, timings, proposal_cloud=cloud, proposal_mask=everything)
 
     extraction = cfg.extraction if scales is None else replace(cfg.extraction, scales=scales)
     instances = timed("object_extraction", lambda: extract_objects(scene, object_phrase, extraction))
@@ -139,13 +155,23 @@ def run_grasp_query(
     tree = cKDTree(obj.points)
     d, _ = tree.query(cloud.points, distance_upper_bound=cfg.object_mask_radius)
     object_mask = np.isfinite(d)
-    if not object_mask.any():
-        raise NoGraspError(f"no scene-cloud point lies within {cfg.object_mask_radius * 1000:.0f} mm of the extracted "
-                           f"{object_phrase!r} ({len(obj.points)} points)")
     part = timed("part_query", lambda: conditional_part_query(scene, obj.points, part_phrase, scales=scales))
-    grasps = timed("grasp_planning", lambda: plan(object_mask))
+    if part_relevancy_override is not None:
+        part = replace(part, relevancy=np.asarray(part_relevancy_override(obj.points), dtype=np.float64))
+    p_cloud, p_mask = proposal_cloud(cloud, obj, object_mask, cfg.object_mask_radius)
+    scene_rel = np.zeros(len(cloud))
+    if object_mask.any():
+        _, nearest = tree.query(cloud.points[object_mask])
+        scene_rel[object_mask] = part.relevancy[nearest]
+
+    def result(ranked: RankedGrasps) -> GraspQueryResult:
+        return GraspQueryResult(object_phrase, part_phrase, scene.name, scene.feature_source, cfg.semantics, cloud,
+                                object_mask, obj, part, scene_rel, ranked, timings, instances, p_cloud, p_mask)
+
+    grasps = timed("grasp_planning", lambda: proposer.propose(p_cloud.points, p_cloud.normals, p_cloud.colors, p_mask))
     if len(grasps) == 0:
-        raise NoGraspError(f"the planner found no grasp on the {object_phrase!r} ({int(object_mask.sum())} scene points)")
+        raise NoGraspError(f"the planner found no grasp on the {object_phrase!r} ({int(p_mask.sum())} object points)",
+                           partial=result(rank_grasps(np.zeros((0, 17)), obj.points, part.relevancy, cfg.ranking)))
     if cfg.semantics == "geometric":
         ranking = replace(cfg.ranking, semantic_weight=0.0, geometric_weight=1.0)
     elif cfg.semantics == "part":
@@ -153,8 +179,4 @@ def run_grasp_query(
     else:
         raise ValueError(f"unknown semantics {cfg.semantics!r}; choose part, object-times-part or geometric")
     ranked = timed("ranking", lambda: rank_grasps(grasps, obj.points, part.relevancy, ranking))
-    scene_rel = np.zeros(len(cloud))
-    _, nearest = tree.query(cloud.points[object_mask])
-    scene_rel[object_mask] = part.relevancy[nearest]
-    return GraspQueryResult(object_phrase, part_phrase, scene.name, scene.feature_source, cfg.semantics, cloud, object_mask,
-                            obj, part, scene_rel, ranked, timings, instances)
+    return result(ranked)

@@ -30,12 +30,13 @@ from rich.console import Console
 from rich.markup import escape
 from typing_extensions import Annotated
 
-from grasping.grasp_array import check_grasps, depths, heights, rotations, translations, widths, with_scores
+from grasping.grasp_array import check_grasps, depths, rotations, translations, widths, with_scores
 from grasping.grasp_query import GraspQueryConfig, GraspQueryResult, NoGraspError, run_grasp_query
 from grasping.object_extraction import ObjectNotFoundError
 from grasping.ranking import RankedGrasps, RankingConfig
 from grasping.scene import GraspScene, parse_query
 from grasping.scene_cloud import SceneCloud, scene_point_cloud
+from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
 
 __all__ = [
     "CLOUD_NODE",
@@ -44,7 +45,6 @@ __all__ = [
     "GraspViewer",
     "GraspViewerCliArgs",
     "GraspViewerConfig",
-    "GripperGeometry",
     "QuerySummary",
     "entrypoint",
     "gripper_mesh",
@@ -59,20 +59,6 @@ persistent message buffer replace old meshes instead of growing with every query
 
 
 # -- geometry -----------------------------------------------------------------------------------
-
-
-@dataclass
-class GripperGeometry:
-    """Drawn gripper parts in the grasp frame (x approach, y closing, z finger height), metres.
-
-    Fingers span approach coordinates ``[-finger_base, depth]`` with inner faces at ``y = +-width/2`` and
-    the grasp's own height, as the grasp volume that :mod:`grasping.ranking` scores; the palm joins them
-    behind ``-finger_base`` and the stem points back along ``-x``, where the wrist would be.
-    """
-
-    finger_width: float = 0.004
-    finger_base: float = 0.02
-    stem_length: float = 0.04
 
 
 _BOX_FACES = np.array(
@@ -91,20 +77,13 @@ def _box(lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
 
 
 def gripper_mesh(
-    grasp: Float[np.ndarray, "17"], geometry: Optional[GripperGeometry] = None
-) -> Tuple[Float[np.ndarray, "32 3"], Int[np.ndarray, "48 3"]]:
-    """World-frame vertices and faces of a parallel-jaw gripper (two fingers, palm, stem) for one grasp row."""
-    geo = geometry or GripperGeometry()
+    grasp: Float[np.ndarray, "17"], gripper: ParallelGripper = DEFAULT_GRIPPER
+) -> Tuple[Float[np.ndarray, "V 3"], Int[np.ndarray, "F 3"]]:
+    """World-frame vertices and faces of the robot's gripper (:mod:`robot.hardware.gripper`: pads, finger
+    links, palm, body), open for one grasp row: the boxes the sampler and the motion planner check."""
     g = check_grasps(np.asarray(grasp).reshape(1, -1))
-    w, h, d = float(widths(g)[0]), float(heights(g)[0]), float(depths(g)[0])
-    fw, base, hw, hh = geo.finger_width, geo.finger_base, w / 2, h / 2
-    boxes = [
-        _box((-base, -hw - fw, -hh), (d, -hw, hh)),  # finger at -y
-        _box((-base, hw, -hh), (d, hw + fw, hh)),  # finger at +y
-        _box((-base - fw, -hw - fw, -hh), (-base, hw + fw, hh)),  # palm
-        _box((-base - fw - geo.stem_length, -fw / 2, -fw / 2), (-base - fw, fw / 2, fw / 2)),  # stem
-    ]
-    local = np.concatenate(boxes)
+    boxes = gripper.grasp_boxes(float(widths(g)[0]), float(depths(g)[0]))
+    local = np.concatenate([_box(b.lo, b.hi) for b in boxes])
     faces = np.concatenate([_BOX_FACES + 8 * i for i in range(len(boxes))])
     return local @ rotations(g)[0].T + translations(g)[0], faces
 
@@ -154,7 +133,8 @@ class GraspViewerConfig:
     """Grasps drawn initially."""
     max_top_k: int = 50
     """Upper end of the "grasps shown" slider (each grasp is one mesh sent to the browser)."""
-    gripper: GripperGeometry = field(default_factory=GripperGeometry)
+    gripper: ParallelGripper = field(default_factory=lambda: DEFAULT_GRIPPER)
+    """The gripper drawn at each grasp (the robot's, by default)."""
     point_size: float = 0.004
     """Scene-cloud point size in metres (about the cloud's voxel spacing)."""
     mask_color: Tuple[int, int, int] = (255, 0, 200)

@@ -44,6 +44,7 @@ from lerftogo_method.features.oracle import (ROLE_BACKGROUND, ROLE_OBJECT, ROLE_
                                              OracleClipExtractor, OracleDinoConfig, OracleDinoExtractor,
                                              SceneLabels, scene_labels)
 from lerftogo_method.relevancy import CANONICAL_NEGATIVES, relevancy
+from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
 
 __all__ = ["GraspContents", "GroundTruthScene", "GroundTruthSceneConfig", "default_gt_scales"]
 
@@ -320,11 +321,11 @@ class GroundTruthScene:
         return relevancy_scale_search(self.per_scale_relevancy(points, [phrase], scales)[phrase], scales, mask)
 
     # -- judging ------------------------------------------------------------------------------
-    def grasp_contents(self, grasps: Float[np.ndarray, "N 17"], finger_base: float = 0.0) -> List[GraspContents]:
-        """What labelled surface lies between each grasp's jaws (the box between the fingers,
-        ``|y| <= width/2``, ``-finger_base <= x <= depth``, ``|z| <= height/2``)."""
+    def grasp_contents(self, grasps: Float[np.ndarray, "N 17"], gripper: ParallelGripper = DEFAULT_GRIPPER) -> List[GraspContents]:
+        """What labelled surface lies between each grasp's pads (the gripper's jaw box, the volume the ranking
+        scores too)."""
         out = []
-        for idx in points_in_grasp_volumes(grasps, self.surface_points, finger_base=finger_base, tree=self._surface_tree):
+        for idx in points_in_grasp_volumes(grasps, self.surface_points, gripper=gripper, tree=self._surface_tree):
             labs = self.surface_labels[idx]
             labs = labs[np.array([self.labels.roles[k] != ROLE_BACKGROUND for k in labs], dtype=bool)] if len(labs) else labs
             if len(labs) == 0:

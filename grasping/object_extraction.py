@@ -29,9 +29,10 @@ from scipy import ndimage
 
 from grasping.flood_fill import FloodFillConfig
 from grasping.foreground import ForegroundConfig, ForegroundProjection, foreground_mask
-from grasping.planner import look_at_opencv
+from grasping.proposals.hemisphere import look_at_opencv
 from grasping.point_cloud import voxel_downsample
 from grasping.scene import GraspScene, PointRelevancy, SceneView, VirtualCamera
+from grasping.view_normals import view_normals
 
 __all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "extract_objects", "orbit_cameras",
            "top_down_camera"]
@@ -96,6 +97,8 @@ class ExtractedObject:
     cloud_points: Float[np.ndarray, "K 3"]
     """The whole object-centric cloud the fill ran on (the object is ``cloud_points[mask]``)."""
     cloud_colors: Float[np.ndarray, "K 3"]
+    cloud_normals: Float[np.ndarray, "K 3"]
+    """Unit normals of the object-centric cloud from the views' depth (zero where a view had none)."""
     mask: Bool[np.ndarray, "K"]
     top_down: SceneView
     foreground: Bool[np.ndarray, "H W"]
@@ -156,24 +159,30 @@ def _seed_dino(dino: np.ndarray, fg: np.ndarray, pix: int) -> np.ndarray:
 
 def object_centric_cloud(scene: GraspScene, seed: np.ndarray, config: ObjectExtractionConfig,
                          top_down: Optional[SceneView] = None):
-    """Points, colours and DINO seen by the orbit cameras (and the top-down view, when given) within
+    """Points, colours, DINO and normals seen by the orbit cameras (and the top-down view, when given) within
     ``object_crop_radius`` of ``seed``. The top-down view is where the seed was found: without it a seed
-    on a part the side views cannot see (a brush's bristles under its back) has no cloud around it."""
-    pts, cols, feats = [], [], []
+    on a part the side views cannot see (a brush's bristles under its back) has no cloud around it. Normals
+    come from each view's own depth (:func:`grasping.view_normals.view_normals`); points without one get
+    zero normals."""
+    pts, cols, feats, nrms = [], [], [], []
     views = [scene.render(cam, with_dino=True) for cam in orbit_cameras(seed, config)] + ([top_down] if top_down is not None else [])
     for view in views:
         m = view.valid & (np.linalg.norm(view.points - seed, axis=-1) <= config.object_crop_radius)
         if view.dino is None:
             raise ValueError(f"scene {scene.name!r} renders no DINO features; object extraction needs them")
+        n, _ = view_normals(view)
         pts.append(view.points[m])
         cols.append(view.rgb[m])
         feats.append(view.dino[m])
-    points, colors, dino = np.concatenate(pts), np.concatenate(cols), np.concatenate(feats)
+        nrms.append(n[m])
+    points, colors, dino, normals = np.concatenate(pts), np.concatenate(cols), np.concatenate(feats), np.concatenate(nrms)
     if config.voxel_size > 0 and len(points):
         c = dino.shape[1]
-        p, merged, _ = voxel_downsample(points, config.voxel_size, np.concatenate([colors, dino], axis=1))
-        colors, dino, points = merged[:, :3], merged[:, 3:3 + c], p
-    return points, colors.astype(np.float32), dino.astype(np.float32)
+        p, merged, _ = voxel_downsample(points, config.voxel_size, np.concatenate([colors, dino, normals], axis=1))
+        colors, dino, normals, points = merged[:, :3], merged[:, 3:3 + c], merged[:, 3 + c:], p
+        length = np.linalg.norm(normals, axis=1, keepdims=True)
+        normals = np.where(length > 1e-6, normals / np.maximum(length, 1e-12), 0.0)
+    return points, colors.astype(np.float32), dino.astype(np.float32), normals
 
 
 def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtractionConfig] = None) -> List[ExtractedObject]:
@@ -203,7 +212,7 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
     for rank, (pix, value) in enumerate(_instance_seeds(np.where(fg, rel_img, -np.inf), fg, cfg)):
         t1 = time.perf_counter()
         seed = view.points.reshape(-1, 3)[pix].copy()
-        points, colors, dino = object_centric_cloud(scene, seed, cfg, top_down=view)
+        points, colors, dino, normals = object_centric_cloud(scene, seed, cfg, top_down=view)
         if len(points) == 0:
             raise ObjectNotFoundError(f"the orbit views around the seed {seed.round(3).tolist()} for {phrase!r} saw nothing")
         t_orbit = time.perf_counter() - t1
@@ -217,7 +226,8 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
         t_fill = time.perf_counter() - t1 - t_orbit
         results.append(ExtractedObject(
             phrase=phrase, points=points[mask], colors=colors[mask], dino=dino[mask], seed=seed, seed_relevancy=value,
-            scale=search.scale, instance_rank=rank, cloud_points=points, cloud_colors=colors, mask=mask, top_down=view,
+            scale=search.scale, instance_rank=rank, cloud_points=points, cloud_colors=colors, cloud_normals=normals, mask=mask,
+            top_down=view,
             foreground=fg, object_relevancy=rel_img, projection=projection,
             timings={"top_down_render_s": t_render, "foreground_and_seed_s": t_fg, "orbit_render_s": t_orbit,
                      "flood_fill_s": t_fill}))

@@ -4,10 +4,11 @@ The paper ("Grasping"): "The semantic score s_sem for a given grasp is computed 
 relevancy of points within the grasp volume. The geometric score s_geom is the confidence output from
 GraspNet ... we combine the grasp score s = 0.95 s_sem + 0.05 s_geom".
 
-Fixed here: the grasp volume is the box between the jaws in the grasp frame,
-``|y| <= width/2``, ``-finger_base <= x <= depth``, ``|z| <= height/2`` (each grasp's own width, depth and
-height; ``finger_base`` = 0.02 as in graspnetAPI); the points are the *object's* points (the flood-fill
-mask) with their conditional part relevancy; a grasp with no object point in its volume scores 0
+Fixed here: the grasp volume is the space between the gripper's pads in the grasp frame
+(:meth:`robot.hardware.gripper.ParallelGripper.jaw_box`: ``|y| <= width/2``, ``depth - pad_length <= x <=
+depth``, ``|z| <= finger_width/2``, each grasp's own width and depth), the volume the closing fingers hold and
+the benchmark's judge reads; the points are the *object's* points (the flood-fill mask) with their
+conditional part relevancy; a grasp with no object point in its volume scores 0
 semantically; the median of an even count is the mean of the two middle values. The geometric score
 is the planner's confidence (column 0 of the input rows). The returned rows carry the combined score
 ``s`` in column 0, best first; the parts are returned alongside.
@@ -16,14 +17,15 @@ is the planner's confidence (column 0 of the input rows). The returned rows carr
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
 from jaxtyping import Float, Int
 from scipy.spatial import cKDTree
 
-from grasping.grasp_array import DEPTH, HEIGHT, SCORE, WIDTH, check_grasps, rotations, translations, with_scores
+from grasping.grasp_array import DEPTH, SCORE, WIDTH, check_grasps, rotations, translations, with_scores
+from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
 
 __all__ = ["RankedGrasps", "RankingConfig", "grasp_volume_median", "points_in_grasp_volumes", "rank_grasps"]
 
@@ -32,8 +34,8 @@ __all__ = ["RankedGrasps", "RankingConfig", "grasp_volume_median", "points_in_gr
 class RankingConfig:
     semantic_weight: float = 0.95
     geometric_weight: float = 0.05
-    finger_base: float = 0.02
-    """The grasp volume starts this far behind the centre along the approach (graspnetAPI)."""
+    gripper: ParallelGripper = field(default_factory=lambda: DEFAULT_GRIPPER)
+    """Whose pads define the grasp volume."""
 
 
 @dataclass
@@ -60,7 +62,7 @@ class RankedGrasps:
 
 
 def _volume_hits(
-    grasps: np.ndarray, points: np.ndarray, finger_base: float, tree: Optional[cKDTree]
+    grasps: np.ndarray, points: np.ndarray, gripper: ParallelGripper, tree: Optional[cKDTree]
 ) -> tuple[np.ndarray, np.ndarray]:
     """(grasp row, point index) pairs with the point inside that grasp's jaw box."""
     g = check_grasps(grasps)
@@ -68,11 +70,10 @@ def _volume_hits(
     if n == 0 or len(points) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     R, t = rotations(g), translations(g)
-    half_w, half_h, depth = g[:, WIDTH] / 2, g[:, HEIGHT] / 2, g[:, DEPTH]
+    lo, hi = gripper.jaw_boxes(g[:, WIDTH], g[:, DEPTH])
     # Ball around each box's centre with the box's half-diagonal: a superset, then the exact box test.
-    mid = 0.5 * (depth - finger_base)
-    centres = t + R[:, :, 0] * mid[:, None]
-    radius = np.sqrt((0.5 * (depth + finger_base)) ** 2 + half_w**2 + half_h**2) + 1e-9
+    centres = t + np.einsum("nij,nj->ni", R, 0.5 * (lo + hi))
+    radius = np.linalg.norm(0.5 * (hi - lo), axis=1) + 1e-9
     tree = tree if tree is not None else cKDTree(points)
     hits = tree.query_ball_point(centres, r=radius)
     lengths = np.fromiter((len(h) for h in hits), dtype=np.int64, count=n)
@@ -80,24 +81,19 @@ def _volume_hits(
     row = np.repeat(np.arange(n), lengths)
     local = np.einsum("kij,ki->kj", R[row], points[idx] - t[row])  # R^T (p - t)
     eps = 1e-9
-    inside = (
-        (np.abs(local[:, 1]) <= half_w[row] + eps)
-        & (local[:, 0] >= -finger_base - eps)
-        & (local[:, 0] <= depth[row] + eps)
-        & (np.abs(local[:, 2]) <= half_h[row] + eps)
-    )
+    inside = np.all((local >= lo[row] - eps) & (local <= hi[row] + eps), axis=1)
     return row[inside], idx[inside]
 
 
 def points_in_grasp_volumes(
     grasps: Float[np.ndarray, "N 17"],
     points: Float[np.ndarray, "M 3"],
-    finger_base: float = 0.02,
+    gripper: ParallelGripper = DEFAULT_GRIPPER,
     tree: Optional[cKDTree] = None,
 ) -> list[Int[np.ndarray, "K"]]:
     """For each grasp, the indices of ``points`` inside its jaw box (sorted)."""
     n = len(check_grasps(grasps))
-    row, idx = _volume_hits(grasps, np.asarray(points, dtype=np.float64), finger_base, tree)
+    row, idx = _volume_hits(grasps, np.asarray(points, dtype=np.float64), gripper, tree)
     order = np.lexsort((idx, row))
     row, idx = row[order], idx[order]
     bounds = np.searchsorted(row, np.arange(n + 1))
@@ -108,7 +104,7 @@ def grasp_volume_median(
     grasps: Float[np.ndarray, "N 17"],
     points: Float[np.ndarray, "M 3"],
     values: Float[np.ndarray, "M"],
-    finger_base: float = 0.02,
+    gripper: ParallelGripper = DEFAULT_GRIPPER,
     tree: Optional[cKDTree] = None,
 ) -> tuple[Float[np.ndarray, "N"], Int[np.ndarray, "N"]]:
     """Median of ``values`` over the points inside each grasp's jaw box (0 where none), and the counts."""
@@ -116,7 +112,7 @@ def grasp_volume_median(
     med, cnt = np.zeros(n), np.zeros(n, dtype=np.int64)
     if n == 0 or len(points) == 0:
         return med, cnt
-    row, idx = _volume_hits(grasps, np.asarray(points, dtype=np.float64), finger_base, tree)
+    row, idx = _volume_hits(grasps, np.asarray(points, dtype=np.float64), gripper, tree)
     v = np.asarray(values, dtype=np.float64)[idx]
     cnt = np.bincount(row, minlength=n)
     order = np.lexsort((v, row))
@@ -142,7 +138,7 @@ def rank_grasps(
         raise ValueError(f"{len(object_points)} object points but {len(relevancy)} relevancy values")
     if not np.all(np.isfinite(relevancy)):
         raise ValueError("relevancy contains NaN or infinite values")
-    semantic, count = grasp_volume_median(g, np.asarray(object_points, dtype=np.float64), relevancy, cfg.finger_base)
+    semantic, count = grasp_volume_median(g, np.asarray(object_points, dtype=np.float64), relevancy, cfg.gripper)
     geometric = g[:, SCORE].copy()
     score = cfg.semantic_weight * semantic + cfg.geometric_weight * geometric
     order = np.argsort(-score, kind="stable")

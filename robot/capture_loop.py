@@ -238,7 +238,7 @@ class RobotCaptureLoop:
                        for c2w, seed in zip(traj.c2w_opencv, seeds)])
         if cfg.check_table:
             planner = MotionPlannerConfig(robot=self.robot).setup()
-            nominal = GraspRow(0.0, planner.config.gripper.max_width, 0.02, 0.03, np.eye(3), np.zeros(3), -1)
+            nominal = GraspRow(0.0, self.robot.gripper.max_opening, self.robot.gripper.finger_width, 0.03, np.eye(3), np.zeros(3), -1)
             chain = [qs[0]] + [planner.interpolate(qs[i], qs[i + 1])[1:] for i in range(len(qs) - 1)]
             reason = planner.check_configurations(np.vstack([c if c.ndim == 2 else c[None] for c in chain]), nominal,
                                                   "the capture sweep", None)

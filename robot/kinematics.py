@@ -10,10 +10,12 @@ Frames (all 4x4 homogeneous, metres):
   bottom of the mounting plate, z along joint 1. At q = 0 the arm lies stretched along base -x. ROS's
   ``base_link`` is this frame rotated by 180 deg about z; do not mix them.
 * **flange** — DH frame 6 (ROS ``tool0``): origin on the tool flange face, z out of the flange.
-* **tcp** — the gripper's tool centre point: ``tcp_offset`` along flange z, same axes as the flange.
-  The gripper closes along tcp y.
+* **tcp** — the gripper's tool centre point: midway between the fingertips, ``tcp_offset`` (the gripper's
+  :attr:`~robot.hardware.gripper.ParallelGripper.flange_to_fingertips`) along flange z, same axes as the
+  flange. The gripper closes along tcp y. It is fixed to the gripper, so the controller keeps one TCP.
 * **grasp** — graspnetAPI's grasp frame (x = approach, y = jaw closing axis, z = finger height, origin =
-  grasp centre). We put the TCP on the grasp centre: tcp z = grasp x, tcp y = grasp y, tcp x = -grasp z.
+  grasp centre). tcp z = grasp x, tcp y = grasp y, tcp x = -grasp z; the TCP sits ``depth`` (the row's) beyond
+  the grasp centre along the approach, where the fingertips are.
 
 ``ur_analytic_ik`` conventions, determined by experiment (``tests/test_kinematics.py`` keeps them
 checked): ``ur5.forward_kinematics(*q)`` equals the product of our standard-DH link transforms
@@ -26,12 +28,15 @@ reach).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional, Tuple
 
 import numpy as np
 import ur_analytic_ik
 from jaxtyping import Float
+
+from robot.hardware.gripper import ParallelGripper
+from robot.hardware.mount import DEFAULT_MOUNT
 
 # Standard UR5 DH parameters (Universal Robots' published table), metres / radians.
 UR5_D: Tuple[float, ...] = (0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823)
@@ -144,18 +149,18 @@ class GraspRow:
 class RobotSetup:
     """Where the arm stands, what it holds and how far its joints may turn.
 
-    The defaults put the base plate on the table top 55 cm behind the workspace centre (world -x), base
-    axes aligned with the world, so base +x points at the workspace (the arm's zero pose, stretched
-    along base -x, points away from it and q1 = pi faces the table); the gripper is Robotiq 2F-85-like
-    with its grasp centre 15 cm out along the flange z.
+    The defaults (:mod:`robot.hardware.mount`) put the base plate on the table top 55 cm behind the workspace
+    centre (world -x), base axes aligned with the world, so base +x points at the workspace (the arm's zero
+    pose, stretched along base -x, points away from it and q1 = pi faces the table); the gripper is
+    :class:`~robot.hardware.gripper.ParallelGripper` (Robotiq 2F-85-sized), its fingertips
+    ``gripper.flange_to_fingertips`` out along the flange z.
     """
 
-    base_position: Tuple[float, float, float] = (-0.55, 0.0, 0.0)
+    base_position: Tuple[float, float, float] = DEFAULT_MOUNT.base_position
     """Base origin in the world (metres); z = 0 is the table top."""
-    base_yaw_deg: float = 0.0
+    base_yaw_deg: float = DEFAULT_MOUNT.base_yaw_deg
     """Rotation of the base about world z (0 = base axes aligned with the world)."""
-    tcp_offset: float = 0.15
-    """Flange -> TCP (= grasp centre) distance along flange z."""
+    gripper: ParallelGripper = field(default_factory=ParallelGripper)
     joint_lower: Tuple[float, ...] = (-TWO_PI, -TWO_PI, -math.pi, -TWO_PI, -TWO_PI, -TWO_PI)
     joint_upper: Tuple[float, ...] = (TWO_PI, TWO_PI, math.pi, TWO_PI, TWO_PI, TWO_PI)
     """Joint limits (rad): the UR5's +-2 pi everywhere except the elbow, which its own links limit to +-pi."""
@@ -177,14 +182,20 @@ class RobotSetup:
         return translation(self.base_position) @ rot_z(math.radians(self.base_yaw_deg))
 
     @property
+    def tcp_offset(self) -> float:
+        """Flange -> TCP (midway between the fingertips) distance along flange z."""
+        return self.gripper.flange_to_fingertips
+
+    @property
     def T_flange_tcp(self) -> Float[np.ndarray, "4 4"]:
         return translation((0.0, 0.0, self.tcp_offset))
 
-    @property
-    def T_grasp_tcp(self) -> Float[np.ndarray, "4 4"]:
-        """Grasp frame -> TCP frame (same origin; tcp z = approach)."""
+    @staticmethod
+    def T_grasp_tcp(depth: float) -> Float[np.ndarray, "4 4"]:
+        """Grasp frame -> TCP frame for a grasp of this depth (tcp z = approach, origin at the fingertips)."""
         T = np.eye(4)
         T[:3, :3] = R_GRASP_TCP
+        T[0, 3] = depth
         return T
 
     @property
@@ -206,12 +217,13 @@ class RobotSetup:
     def fk_tcp(self, q: Float[np.ndarray, "*batch 6"]) -> Float[np.ndarray, "*batch 4 4"]:
         return self.fk_flange(q) @ self.T_flange_tcp
 
-    def fk_grasp(self, q: Float[np.ndarray, "*batch 6"]) -> Float[np.ndarray, "*batch 4 4"]:
-        """World pose of the grasp frame the gripper realises at ``q``."""
-        return self.fk_tcp(q) @ rigid_inverse(self.T_grasp_tcp)
+    def fk_grasp(self, q: Float[np.ndarray, "*batch 6"], depth: float) -> Float[np.ndarray, "*batch 4 4"]:
+        """World pose of the frame of a grasp of ``depth`` that the gripper realises at ``q``."""
+        return self.fk_tcp(q) @ rigid_inverse(self.T_grasp_tcp(depth))
 
-    def tcp_from_grasp(self, T_world_grasp: Float[np.ndarray, "4 4"]) -> Float[np.ndarray, "4 4"]:
-        return np.asarray(T_world_grasp, float) @ self.T_grasp_tcp
+    def tcp_from_grasp(self, T_world_grasp: Float[np.ndarray, "4 4"], depth: float) -> Float[np.ndarray, "4 4"]:
+        """World TCP pose that realises a grasp (its frame and depth)."""
+        return np.asarray(T_world_grasp, float) @ self.T_grasp_tcp(depth)
 
     def world_to_base(self, T_world: Float[np.ndarray, "*batch 4 4"]) -> Float[np.ndarray, "*batch 4 4"]:
         return rigid_inverse(self.T_world_base) @ T_world

@@ -7,9 +7,9 @@ Collision model (deliberately simple and conservative, metres, world frame):
 
 * arm links: capsules between the UR5 joint frames (radii 5–6 cm, offsets along the joint axes as on
   the real arm); the static base is not checked, the shoulder is checked against the cloud only;
-* gripper: two finger boxes, a palm box and a body box in the grasp frame (graspnetAPI geometry:
-  fingers from 2 cm behind the grasp centre to ``depth`` in front), fingers opened to the grasp width
-  plus a clearance;
+* gripper: the boxes of :class:`robot.hardware.gripper.ParallelGripper` (the robot's ``gripper``: pads,
+  finger links, palm, body up to the flange) in the grasp frame, the fingers opened for the approach — the
+  same boxes the grasp-proposal sampler checks and the simulated gripper is built from;
 * table: the plane z = ``table_height``; links must stay ``table_margin`` above it, the gripper body a
   little less, the fingertips may touch it;
 * scene: a point cloud (scipy cKDTree). Points within ``table_point_band`` of the table are the table
@@ -32,10 +32,16 @@ import numpy as np
 from jaxtyping import Float
 from scipy.spatial import cKDTree
 
+from robot.hardware.protocol import DEFAULT_PROTOCOL, GraspProtocol
 from robot.kinematics import UR5_A, UR5_D, GraspRow, RobotSetup, rigid_inverse
 
 
 TABLE_SKIP, TABLE_BOTH, TABLE_FAR_END = 0, 1, 2
+
+
+def _is_finger(box_name: str) -> bool:
+    """Pads and finger links may touch the table (compliant pads); palm and body may not."""
+    return "finger" in box_name
 
 
 @dataclass
@@ -92,48 +98,6 @@ class ArmGeometry:
 
 
 @dataclass
-class GripperGeometry:
-    """Robotiq 2F-85-like parallel-jaw gripper as boxes in the grasp frame (x approach, y jaw axis)."""
-
-    max_width: float = 0.085
-    open_clearance: float = 0.01
-    """The gripper opens this much wider than the grasp width before approaching."""
-    finger_thickness: float = 0.01
-    finger_base: float = 0.02
-    """graspnetAPI: the fingers start this far behind the grasp centre."""
-    palm_thickness: float = 0.02
-    body_half_width: float = 0.045
-    """Half size of palm and body along the jaw axis."""
-    body_half_thickness: float = 0.035
-    """Half size of palm and body along the finger-height axis."""
-
-    def opening(self, grasp_width: float) -> float:
-        return min(self.max_width, grasp_width + self.open_clearance)
-
-    def boxes(self, grasp: GraspRow, flange_distance: float) -> Tuple[List[str], np.ndarray, np.ndarray]:
-        """Names, centres (K, 3) and half extents (K, 3) in the grasp frame, fingers opened for the approach."""
-        w = self.opening(grasp.width) / 2
-        ft, fb, h = self.finger_thickness, self.finger_base, grasp.height / 2
-        palm_back = fb + self.palm_thickness
-        yw = max(w + ft, self.body_half_width)
-        spec = [
-            ("left finger", (-fb, grasp.depth), (w, w + ft), (-h, h)),
-            ("right finger", (-fb, grasp.depth), (-w - ft, -w), (-h, h)),
-            ("palm", (-palm_back, -fb), (-yw, yw), (-self.body_half_thickness, self.body_half_thickness)),
-            ("gripper body", (-flange_distance, -palm_back), (-self.body_half_width, self.body_half_width),
-             (-self.body_half_thickness, self.body_half_thickness)),
-        ]
-        lo = np.array([[x[0], y[0], z[0]] for _, x, y, z in spec])
-        hi = np.array([[x[1], y[1], z[1]] for _, x, y, z in spec])
-        return [s[0] for s in spec], (lo + hi) / 2, (hi - lo) / 2
-
-    def jaw_volume(self, grasp: GraspRow) -> Tuple[np.ndarray, np.ndarray]:
-        """Lower and upper corners (grasp frame) of the space between the open fingers: the object."""
-        w = self.opening(grasp.width) / 2
-        return np.array([-self.finger_base, -w, -grasp.height / 2]), np.array([grasp.depth, w, grasp.height / 2])
-
-
-@dataclass
 class GraspPlan:
     """The outcome of planning one grasp. Joint vectors are radians; poses are world-frame TCP poses."""
 
@@ -172,11 +136,8 @@ class MotionPlannerConfig:
     _target: type = field(default_factory=lambda: GraspPlanner)
     robot: RobotSetup = field(default_factory=RobotSetup)
     arm: ArmGeometry = field(default_factory=ArmGeometry)
-    gripper: GripperGeometry = field(default_factory=GripperGeometry)
-    pre_grasp_distance: float = 0.05
-    """Pre-grasp = grasp moved back along the approach by this much (paper: 5 cm)."""
-    lift_height: float = 0.10
-    """Post-grasp = grasp moved up world z by this much (paper: 10 cm)."""
+    protocol: GraspProtocol = field(default_factory=lambda: DEFAULT_PROTOCOL)
+    """Pre-grasp distance and lift height."""
     interpolation_steps: int = 10
     """At least this many intervals per path segment..."""
     max_joint_step: float = 0.02
@@ -192,8 +153,6 @@ class MotionPlannerConfig:
     """Cloud points lower than table_height + this are the table itself and are dropped."""
     cloud_margin: float = 0.01
     """Arm links keep this clearance from cloud points."""
-    gripper_cloud_margin: float = 0.003
-    """Gripper boxes keep this clearance from cloud points (the grasp generator already kept them clear)."""
     lift_ignore_radius: float = 0.08
     """During the lift, cloud points this close to the grasp centre travel with the object and are ignored
     (used when no ``object_points`` are given)."""
@@ -231,13 +190,18 @@ class GraspPlanner:
             self.points, self.tree = pts, cKDTree(pts)
 
     # -- geometry helpers ------------------------------------------------------------------------
+    def _gripper_boxes(self, grasp: GraspRow) -> Tuple[List[str], np.ndarray, np.ndarray]:
+        """Names, centres (K, 3) and half extents (K, 3) of the open gripper's boxes in the grasp frame."""
+        boxes = self.robot.gripper.grasp_boxes(grasp.width, grasp.depth)
+        return [b.name for b in boxes], np.stack([b.center for b in boxes]), np.stack([b.half for b in boxes])
+
     def waypoint_poses(self, grasp: GraspRow) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World TCP poses of pre-grasp, grasp and post-grasp."""
-        T_grasp = self.robot.tcp_from_grasp(grasp.pose)
+        T_grasp = self.robot.tcp_from_grasp(grasp.pose, grasp.depth)
         T_pre = T_grasp.copy()
-        T_pre[:3, 3] -= self.config.pre_grasp_distance * grasp.approach
+        T_pre[:3, 3] -= self.config.protocol.pre_grasp_distance * grasp.approach
         T_post = T_grasp.copy()
-        T_post[2, 3] += self.config.lift_height
+        T_post[2, 3] += self.config.protocol.lift_height
         return T_pre, T_grasp, T_post
 
     def interpolate(self, q0: np.ndarray, q1: np.ndarray) -> Float[np.ndarray, "K 6"]:
@@ -251,7 +215,7 @@ class GraspPlanner:
         """Mask of cloud points that belong to the grasped object (ignored in collision tests)."""
         if self.points is None:
             return None
-        lo, hi = self.config.gripper.jaw_volume(grasp)
+        lo, hi = self.robot.gripper.between_fingers(grasp.width, grasp.depth)
         local = (self.points - grasp.center) @ grasp.rotation
         mask = np.all((local >= lo - 1e-9) & (local <= hi + 1e-9), axis=1)
         if lift:
@@ -297,13 +261,13 @@ class GraspPlanner:
         qs = np.atleast_2d(qs)
         frames = self.robot.joint_frames(qs)
         # Gripper against the table, then the arm against the table.
-        names, centres, halves = cfg.gripper.boxes(grasp, self.robot.tcp_offset)
-        T_g = frames[:, 6] @ self.robot.T_flange_tcp @ rigid_inverse(self.robot.T_grasp_tcp)
+        names, centres, halves = self._gripper_boxes(grasp)
+        T_g = frames[:, 6] @ self.robot.T_flange_tcp @ rigid_inverse(self.robot.T_grasp_tcp(grasp.depth))
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
         for k, name in enumerate(names):
             corners = centres[k] + signs * halves[k]  # (8, 3) grasp frame
             z = np.einsum("mj,cj->mc", T_g[:, 2, :3], corners) + T_g[:, 2, 3][:, None]
-            margin = cfg.finger_table_margin if "finger" in name else cfg.gripper_table_margin
+            margin = cfg.finger_table_margin if _is_finger(name) else cfg.gripper_table_margin
             bad = np.flatnonzero(z.min(axis=1) < cfg.table_height + margin)
             if len(bad):
                 return f"{name} goes below the table top ({z[bad[0]].min():+.3f} m) on {phase}"
@@ -317,7 +281,7 @@ class GraspPlanner:
             return None
         for m in range(len(qs)):
             for k, name in enumerate(names):
-                if self._box_cloud_hit(T_g[m], centres[k], halves[k], cfg.gripper_cloud_margin, excluded):
+                if self._box_cloud_hit(T_g[m], centres[k], halves[k], cfg.protocol.gripper_clearance, excluded):
                     return f"{name} hits the scene point cloud on {phase}"
         if check_arm:
             lengths = cfg.arm.link_lengths()
@@ -343,7 +307,8 @@ class GraspPlanner:
         cfg, robot = self.config, self.robot
         grasp = grasp_row if isinstance(grasp_row, GraspRow) else GraspRow.from_array(grasp_row)
         q_start = np.asarray(q_start, dtype=float).reshape(6)
-        base = GraspPlan(False, "", grasp=grasp, q_start=q_start, open_width=cfg.gripper.opening(grasp.width))
+        gripper = robot.gripper
+        base = GraspPlan(False, "", grasp=grasp, q_start=q_start, open_width=gripper.opening(grasp.width))
         T_pre, T_grasp, T_post = self.waypoint_poses(grasp)
         base.T_pre, base.T_grasp, base.T_post = T_pre, T_grasp, T_post
 
@@ -353,8 +318,10 @@ class GraspPlanner:
 
         if not robot.within_limits(q_start):
             return fail("the start configuration is outside the joint limits")
-        if grasp.width > cfg.gripper.max_width + 1e-9:
-            return fail(f"grasp width {grasp.width:.3f} m exceeds the gripper's {cfg.gripper.max_width:.3f} m opening")
+        if grasp.width > gripper.max_opening + 1e-9:
+            return fail(f"grasp width {grasp.width:.3f} m exceeds the gripper's {gripper.max_opening:.3f} m opening")
+        if not 0.0 <= grasp.depth <= gripper.max_depth + 1e-9:
+            return fail(f"grasp depth {grasp.depth:.3f} m puts the contacts off the pads (0 to {gripper.max_depth:.3f} m)")
         object_tree = cKDTree(np.asarray(object_points, float).reshape(-1, 3)) if object_points is not None and len(object_points) else None
         excl_approach = self._excluded(grasp, lift=False, object_tree=None)
         excl_lift = self._excluded(grasp, lift=True, object_tree=object_tree)
@@ -400,17 +367,17 @@ class GraspPlanner:
     def _check_gripper_at(self, T_world_grasp: np.ndarray, grasp: GraspRow, excluded: Optional[np.ndarray]) -> Optional[str]:
         """The gripper alone at a grasp-frame pose against the table and the cloud (needs no IK)."""
         cfg = self.config
-        names, centres, halves = cfg.gripper.boxes(grasp, self.robot.tcp_offset)
+        names, centres, halves = self._gripper_boxes(grasp)
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
         T = T_world_grasp
         for k, name in enumerate(names):
             z = (T[:3, :3] @ (centres[k] + signs * halves[k]).T)[2] + T[2, 3]
-            margin = cfg.finger_table_margin if "finger" in name else cfg.gripper_table_margin
+            margin = cfg.finger_table_margin if _is_finger(name) else cfg.gripper_table_margin
             if z.min() < cfg.table_height + margin:
                 return f"{name} goes below the table top ({z.min():+.3f} m) at the grasp pose"
         if self.tree is not None:
             for k, name in enumerate(names):
-                if self._box_cloud_hit(T, centres[k], halves[k], cfg.gripper_cloud_margin, excluded):
+                if self._box_cloud_hit(T, centres[k], halves[k], cfg.protocol.gripper_clearance, excluded):
                     return f"{name} hits the scene point cloud at the grasp pose"
         return None
 
@@ -453,12 +420,12 @@ class GraspPlanner:
             if reason:
                 return reason
         # Which variant of the grasp this branch realises (identity or the 180 deg flip about the approach).
-        R_real = robot.fk_grasp(q_g)[:3, :3]
+        R_real = robot.fk_grasp(q_g, grasp.depth)[:3, :3]
         flipped = bool(np.dot(R_real[:, 1], grasp.rotation[:, 1]) < 0)
         return GraspPlan(
             True, "ok", grasp=grasp, q_start=q_start, q_pre=q_pre, q_grasp=q_g, q_post=q_post,
             path=np.concatenate([approach, lift[1:]]), grasp_index_in_path=len(approach) - 1, transit=transit,
-            T_pre=T_pre, T_grasp=T_grasp, T_post=T_post, open_width=cfg.gripper.opening(grasp.width), flipped=flipped,
+            T_pre=T_pre, T_grasp=T_grasp, T_post=T_post, open_width=robot.gripper.opening(grasp.width), flipped=flipped,
         )
 
     def select_grasp(self, grasps: Float[np.ndarray, "N 17"], q_start: Float[np.ndarray, "6"],

@@ -24,6 +24,7 @@ from jaxtyping import Float
 from rich.console import Console
 from scipy.spatial.transform import Rotation
 
+from robot.hardware.gripper import DEFAULT_GRIPPER
 from robot.kinematics import RobotSetup
 from robot.motion_planning import GraspPlan
 
@@ -103,7 +104,7 @@ class Gripper(Protocol):
 class NoOpGripper:
     """Stands in when no gripper is attached (or in a dry run): remembers what it was told."""
 
-    def __init__(self, max_width: float = 0.085) -> None:
+    def __init__(self, max_width: float = DEFAULT_GRIPPER.max_opening) -> None:
         self.max_width = max_width
         self._width = max_width
         self.calls: List[Tuple[str, Optional[float]]] = []
@@ -128,7 +129,7 @@ class RobotiqURCapGripper:
     moving, 1/2 when the fingers stopped on an object, 3 at the requested position.
     """
 
-    def __init__(self, host: str, port: int = 63352, max_width: float = 0.085, speed: int = 255, force: int = 100,
+    def __init__(self, host: str, port: int = 63352, max_width: float = DEFAULT_GRIPPER.max_opening, speed: int = 255, force: int = 100,
                  timeout_s: float = 5.0, socket_factory: Callable[..., Any] = socket.create_connection,
                  sleep: Callable[[float], None] = time.sleep) -> None:
         self.max_width = max_width

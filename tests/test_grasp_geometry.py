@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from grasping.antipodal import AntipodalConfig, GripperConfig
 from grasping.flood_fill import FloodFillConfig, flood_fill, flood_fill_instances
 from grasping.foreground import ForegroundConfig, _pca, foreground_mask, otsu_threshold
 from grasping.grasp_array import (
@@ -23,15 +22,11 @@ from grasping.grasp_array import (
     transform_grasps,
     translations,
 )
-from grasping.nms import NMSConfig, grasp_nms, rotation_distance
-from grasping.planner import (
-    GraspNetUnavailableError,
-    hemisphere_poses,
-    look_at_opencv,
-    make_planner,
-    plan_from_hemisphere,
-    planner_config,
-)
+from grasping.proposals import make_proposer, proposer_config
+from grasping.proposals.antipodal import AntipodalConfig
+from grasping.proposals.graspnet import GraspNetUnavailableError
+from grasping.proposals.hemisphere import hemisphere_poses, look_at_opencv, plan_from_hemisphere
+from grasping.proposals.nms import NMSConfig, grasp_nms, rotation_distance
 from grasping.point_cloud import (
     PointCloudConfig,
     clean_point_cloud,
@@ -42,6 +37,7 @@ from grasping.point_cloud import (
     voxel_downsample,
 )
 from grasping.ranking import RankingConfig, rank_grasps
+from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
 
 # ---------------------------------------------------------------------------------------------------
 # synthetic clouds (points on a regular grid, exact outward normals)
@@ -303,93 +299,6 @@ def test_flood_fill_stops_at_a_radius_gap():
 
 
 # ---------------------------------------------------------------------------------------------------
-# antipodal grasps
-
-
-def check_grasps_geometry(res, pts, nrm, cfg: AntipodalConfig):
-    """Independent re-check of the sampler's promises."""
-    grasps, contacts = res.grasps, res.contacts
-    g = cfg.gripper
-    cone = math.cos(math.atan(cfg.friction_coef))
-    R, t = rotations(grasps), translations(grasps)
-    assert np.allclose(np.einsum("nji,njk->nik", R, R), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(R), 1)
-    assert np.all(grasps[:, 1] <= g.max_width + 1e-12) and np.all((grasps[:, 0] >= 0) & (grasps[:, 0] <= 1))
-    p1, p2 = pts[contacts[:, 0]], pts[contacts[:, 1]]
-    line = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1, keepdims=True)
-    np.testing.assert_allclose(R[:, :, 1], line, atol=1e-9)  # closing axis along the contact line
-    # The centre is the contact midpoint, or backed off from it along the approach by a standoff.
-    assert np.all(np.isin(np.round(res.standoff, 9), np.round(cfg.standoffs, 9)))
-    np.testing.assert_allclose(t + res.standoff[:, None] * R[:, :, 0], 0.5 * (p1 + p2), atol=1e-12)
-    assert np.all(grasps[:, 3] >= res.standoff - 1e-12)  # contacts never beyond the fingertips
-    assert np.all(np.einsum("ij,ij->i", -nrm[contacts[:, 0]], line) >= cone - 1e-9)
-    assert np.all(np.einsum("ij,ij->i", nrm[contacts[:, 1]], line) >= cone - 1e-9)
-    assert np.all(np.einsum("ij,ij->i", nrm[contacts[:, 0]], nrm[contacts[:, 1]]) <= -math.cos(2 * math.atan(cfg.friction_coef)) + 1e-9)
-    obstacles = pts[pts[:, 2] > cfg.table_band]
-    for i in range(len(grasps)):
-        local = (obstacles - t[i]) @ R[i]
-        w, d, h = grasps[i, 1] / 2, grasps[i, 3], grasps[i, 2] / 2
-        ay = np.abs(local[:, 1])
-        finger = (local[:, 0] >= -g.finger_base) & (local[:, 0] <= d) & (ay >= w) & (ay <= w + g.finger_thickness) & (np.abs(local[:, 2]) <= h)
-        palm = ((local[:, 0] >= -g.finger_base - g.palm_thickness) & (local[:, 0] < -g.finger_base)
-                & (ay <= w + g.finger_thickness) & (np.abs(local[:, 2]) <= g.palm_height / 2))
-        assert not finger.any() and not palm.any(), f"grasp {i} collides"
-        lo, hi = g.boxes(2 * w, d)
-        corners = np.array([[[x, y, z] for x in (l[0], u[0]) for y in (l[1], u[1]) for z in (l[2], u[2])] for l, u in zip(lo, hi)]).reshape(-1, 3)
-        assert np.min(corners @ R[i].T[:, 2] + t[i, 2]) >= cfg.table_height + cfg.table_margin - 1e-9, f"grasp {i} hits the table"
-
-
-def test_antipodal_box_on_table():
-    obj = box_cloud((0.0, 0.0, 0.03), (0.02, 0.05, 0.03))  # 4 cm graspable side, 10 cm wider than the jaws
-    pts, nrm, lab = scene(obj)
-    cfg = AntipodalConfig(num_samples=600, seed=5)
-    sampler = cfg.setup()
-    res = sampler.sample(pts, nrm, subset=np.flatnonzero(lab == 1))
-    assert len(res.grasps) > 50
-    check_grasps_geometry(res, pts, nrm, cfg)
-    y = rotations(res.grasps)[:, :, 1]
-    assert np.all(np.abs(y[:, 0]) > math.cos(math.atan(0.4)))  # only across the 4 cm side
-    np.testing.assert_allclose(res.grasps[:, 1], 0.04 + cfg.width_margin, atol=1e-3)
-    # Grasps from above are preferred and exist; the object id is left to the caller.
-    assert np.any(rotations(res.grasps)[:, 2, 0] < -0.99) and np.all(res.grasps[:, 16] == -1)
-    # Deterministic with a seed.
-    np.testing.assert_array_equal(cfg.setup().sample(pts, nrm, subset=np.flatnonzero(lab == 1)).grasps, res.grasps)
-
-
-def test_antipodal_box_wider_than_the_gripper():
-    obj = box_cloud((0.0, 0.0, 0.02), (0.05, 0.06, 0.02))  # 10 x 12 cm footprint, 4 cm tall
-    pts, nrm, lab = scene(obj)
-    cfg = AntipodalConfig(num_samples=600)
-    res = cfg.setup().sample(pts, nrm, subset=np.flatnonzero(lab == 1))
-    # The 4 cm height is graspable only from the side -- the bottom is on the table, so not at all.
-    assert len(res.grasps) == 0
-    narrow = AntipodalConfig(num_samples=600, gripper=GripperConfig(max_width=0.2))
-    wide = narrow.setup().sample(pts, nrm, subset=np.flatnonzero(lab == 1))
-    assert len(wide.grasps) > 0  # ...whereas a wider gripper does grasp it across
-
-
-def test_antipodal_cylinder_on_table():
-    obj = lying_cylinder_cloud((0.0, 0.0, 0.025), 0.025, 0.12)
-    pts, nrm, lab = scene(obj)
-    cfg = AntipodalConfig(num_samples=800, seed=1)
-    res = cfg.setup().sample(pts, nrm, subset=np.flatnonzero(lab == 1))
-    assert len(res.grasps) > 30
-    check_grasps_geometry(res, pts, nrm, cfg)
-    y = rotations(res.grasps)[:, :, 1]
-    assert np.all(np.abs(y[:, 0]) < 0.1)  # across the diameter (up to ray_radius / d), never along the axis
-    assert np.all(res.grasps[:, 1] <= 0.05 + cfg.width_margin + 2e-4)  # ray_radius slack
-    mid = 0.5 * (pts[res.contacts[:, 0]] + pts[res.contacts[:, 1]])
-    assert np.all(np.abs(mid[:, 2] - 0.025) < 0.012)  # contacts near the axis height
-    # From above the palm would hit the top at the midpoint (r = 2.5 cm > finger_base): backed off.
-    top = rotations(res.grasps)[:, 2, 0] < -0.99
-    assert top.any() and np.all(res.standoff[top] > 0)
-    # The documented confidence formula.
-    wa, wc, wd = cfg.confidence_weights
-    np.testing.assert_allclose(res.grasps[:, 0], wa * res.alignment + wc * res.centred + wd * res.deep, atol=1e-12)
-    np.testing.assert_allclose(res.deep, (res.grasps[:, 3] - res.standoff) / cfg.gripper.finger_depth)
-    assert np.all((res.alignment >= 0) & (res.alignment <= 1) & (res.centred >= 0) & (res.centred <= 1))
-
-
-# ---------------------------------------------------------------------------------------------------
 # NMS
 
 
@@ -418,9 +327,11 @@ def test_ranking_follows_the_formula():
     R = np.eye(3)  # approach +x, jaws along y, height along z
     g = make_grasps([0.8, 0.2, 1.0], [0.04, 0.04, 0.04], 0.02, 0.03, np.stack([R, R, R]),
                     [[0, 0, 0], [1, 1, 1], [0.5, 0, 0]])
+    # The grasp volume is the space between the pads: x in [depth - pad_length, depth] = [-0.01, 0.03],
+    # |y| <= width / 2 = 0.02, |z| <= finger_width / 2 = 0.011 (robot.hardware.gripper).
     pts = np.array([
-        [0.00, 0.00, 0.00], [0.02, 0.019, 0.0], [-0.019, -0.01, 0.009], [0.029, 0.0, -0.009],  # inside grasp 0
-        [0.00, 0.03, 0.0], [-0.03, 0.0, 0.0], [0.04, 0.0, 0.0], [0.0, 0.0, 0.02],  # just outside its box
+        [0.00, 0.00, 0.00], [0.02, 0.019, 0.0], [-0.009, -0.01, 0.009], [0.029, 0.0, -0.010],  # inside grasp 0
+        [0.00, 0.021, 0.0], [-0.011, 0.0, 0.0], [0.031, 0.0, 0.0], [0.0, 0.0, 0.012],  # just outside its box
         [0.5, 0.0, 0.0], [0.51, 0.0, 0.0], [0.5, 0.01, 0.0],  # inside grasp 2
     ])
     rel = np.array([0.1, 0.5, 0.9, 0.3, 1.0, 1.0, 1.0, 1.0, 0.2, 0.6, 0.4])
@@ -439,53 +350,182 @@ def test_ranking_follows_the_formula():
 
 
 # ---------------------------------------------------------------------------------------------------
-# planners
+# grasp proposals (the antipodal cross-section sampler)
 
 
-def test_planner_registry_and_graspnet_error(tmp_path: Path):
-    assert planner_config().__class__.__name__ == "AntipodalPlannerConfig"
+def vertical_cylinder_cloud(center_xy, radius, z0, z1, spacing=0.003, caps=True):
+    th = np.linspace(0, 2 * np.pi, max(8, int(2 * np.pi * radius / spacing)), endpoint=False)
+    zs = np.arange(z0, z1 + 1e-9, spacing)
+    T, Z = np.meshgrid(th, zs, indexing="ij")
+    n = np.stack([np.cos(T.ravel()), np.sin(T.ravel()), np.zeros(T.size)], axis=1)
+    pts = [n * radius + np.column_stack([np.full(T.size, center_xy[0]), np.full(T.size, center_xy[1]), Z.ravel()])]
+    nrm = [n]
+    if caps:
+        g = np.arange(-radius, radius + 1e-9, spacing)
+        G1, G2 = np.meshgrid(g, g)
+        inside = G1**2 + G2**2 <= radius**2
+        for z, sign in ((z1, 1.0), (z0, -1.0)):
+            if z <= 1e-9:
+                continue  # standing on the table
+            pts.append(np.column_stack([G1[inside] + center_xy[0], G2[inside] + center_xy[1], np.full(inside.sum(), z)]))
+            nrm.append(np.tile([0.0, 0.0, sign], (inside.sum(), 1)))
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def assert_clear_of_the_cloud(grasps, pts, margin=0.0):
+    """Independent re-check with the robot's gripper boxes: no point above the table in any box, no corner below."""
+    g = DEFAULT_GRIPPER
+    obstacles = pts[pts[:, 2] > 0.003]
+    R, t = rotations(grasps), translations(grasps)
+    for i in range(len(grasps)):
+        local = (obstacles - t[i]) @ R[i]
+        for box in g.grasp_boxes(grasps[i, 1], grasps[i, 3]):
+            inside = np.all((local > box.lo + margin) & (local < box.hi - margin), axis=1)
+            assert not inside.any(), f"grasp {i}: {inside.sum()} points in its {box.name}"
+            assert np.min(box.corners() @ R[i][2] + t[i, 2]) >= 0.0, f"grasp {i}: {box.name} below the table"
+
+
+def test_proposals_on_a_box_close_across_its_narrow_side():
+    obj = box_cloud((0.0, 0.0, 0.03), (0.02, 0.05, 0.03))  # 4 cm graspable side, 10 cm wider than the jaws
+    pts, nrm, lab = scene(obj)
+    cfg = AntipodalConfig()
+    res = cfg.setup().propose_detailed(pts, nrm, lab == 1)
+    assert len(res.grasps) > 10
+    assert_clear_of_the_cloud(res.grasps, pts)
+    R = rotations(res.grasps)
+    np.testing.assert_allclose(np.einsum("nij,nij->n", R, R), 3.0)  # orthonormal
+    assert np.all(np.abs(R[:, 0, 1]) >= math.cos(math.atan(cfg.friction_coef)) - 1e-9)  # across the 4 cm side, in the cone
+    straight = np.abs(R[:, 0, 1]) > 0.999
+    assert straight.sum() > 5
+    w = res.grasps[straight, 1] - cfg.width_margin  # the contacts' distance: never under the true 4 cm (bins round out)
+    assert np.all((w >= 0.04 - 1e-9) & (w <= 0.04 + 4 * cfg.bin_size + 1e-9))
+    np.testing.assert_allclose(res.grasps[:, 2], DEFAULT_GRIPPER.finger_width)
+    assert np.all((res.grasps[:, 3] >= 0) & (res.grasps[:, 3] <= DEFAULT_GRIPPER.max_depth))
+    assert np.any(R[:, 2, 0] < -0.99)  # grasps from above exist
+    assert np.all(res.grasps[:, 16] == -1) and np.all(np.diff(res.grasps[:, 0]) <= 0)  # best first
+    wa, wc = cfg.confidence_weights
+    np.testing.assert_allclose(res.grasps[:, 0], wa * res.alignment + wc * res.contact, atol=1e-12)
+    assert np.all(res.alignment >= math.cos(math.atan(cfg.friction_coef)) - 1e-9)
+    np.testing.assert_array_equal(cfg.setup().propose_detailed(pts, nrm, lab == 1).grasps, res.grasps)  # seeded
+
+
+def test_proposals_reject_what_the_gripper_cannot_hold():
+    obj = box_cloud((0.0, 0.0, 0.02), (0.05, 0.06, 0.02))  # 10 x 12 cm footprint, 4 cm tall
+    pts, nrm, lab = scene(obj)
+    assert len(AntipodalConfig().setup().propose(pts, nrm, None, lab == 1)) == 0  # the 4 cm sides stand on the table
+    wide = AntipodalConfig(gripper=ParallelGripper(max_opening=0.2, palm_half_width=0.11))
+    assert len(wide.setup().propose(pts, nrm, None, lab == 1)) > 0  # ...a wider gripper grasps it across
+
+
+def cone_cloud(r0, r1, z0, z1, spacing=0.003):
+    """A cone's side (radius r0 at z0 to r1 at z1) with the open top's rim."""
+    pts, nrm = [], []
+    slope = (r1 - r0) / (z1 - z0)
+    for z in np.arange(z0, z1 + 1e-9, spacing):
+        r = r0 + slope * (z - z0)
+        th = np.linspace(0, 2 * np.pi, max(8, int(2 * np.pi * r / spacing)), endpoint=False)
+        n = np.stack([np.cos(th), np.sin(th), np.full(len(th), -slope)], axis=1)
+        pts.append(np.stack([r * np.cos(th), r * np.sin(th), np.full(len(th), z)], axis=1))
+        nrm.append(n / np.linalg.norm(n, axis=1, keepdims=True))
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def test_a_thin_stem_under_a_wide_bowl_gets_side_grasps():
+    """A martini glass: the bowl is too wide and the base too flat; the 9 mm stem between them is the handle."""
+    stem = vertical_cylinder_cloud((0, 0), 0.0045, 0.005, 0.092, caps=False)
+    bowl = cone_cloud(0.006, 0.056, 0.092, 0.165)
+    base = vertical_cylinder_cloud((0, 0), 0.036, 0.0, 0.005)
+    pts, nrm, lab = scene(stem, bowl, base)
+    res = AntipodalConfig().setup().propose_detailed(pts, nrm, lab >= 1)
+    assert_clear_of_the_cloud(res.grasps, pts)
+    t = translations(res.grasps)
+    on_stem = (t[:, 2] > 0.02) & (t[:, 2] < 0.085)
+    assert on_stem.sum() >= 5
+    x = rotations(res.grasps)[on_stem][:, :, 0]
+    assert np.all(np.abs(x[:, 2]) < 0.75)  # from the side: the bowl blocks every approach from above
+    cfg = AntipodalConfig()
+    w = res.grasps[on_stem, 1] - cfg.width_margin  # across the stem, the closing axis within the friction cone of it
+    assert np.all((w >= 0.009 - 1e-9) & (w <= 0.009 / math.cos(math.atan(cfg.friction_coef)) + 4 * cfg.bin_size))
+
+
+def test_a_flat_handle_is_pinched_from_above_near_the_fingertips():
+    handle = box_cloud((0.0, 0.0, 0.0075), (0.06, 0.01, 0.0075))  # 1.5 cm tall, 2 cm wide, lying on the table
+    pts, nrm, lab = scene(handle)
+    cfg = AntipodalConfig()
+    res = cfg.setup().propose_detailed(pts, nrm, lab == 1)
+    R = rotations(res.grasps)
+    top = R[:, 2, 0] < -0.95
+    assert top.sum() >= 5
+    assert_clear_of_the_cloud(res.grasps, pts)
+    # the fingertips stay above the table: depth <= the centre's height minus the margin
+    tips = translations(res.grasps)[top, 2] - res.grasps[top, 3]
+    assert np.all(tips >= cfg.finger_table_margin - 1e-9)
+
+
+def test_proposals_only_approach_the_way_the_arm_can_come():
+    obj = lying_cylinder_cloud((0.1, 0.0, 0.02), 0.02, 0.1)
+    pts, nrm, lab = scene(obj)
+    cfg = AntipodalConfig()
+    res = cfg.setup().propose(pts, nrm, None, lab == 1)
+    assert len(res) > 0
+    x = rotations(res)[:, :, 0]
+    u = translations(res) - cfg.mount.shoulder
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    assert np.all(np.einsum("ij,ij->i", x, u) >= cfg.min_reach_alignment - 1e-9)
+    assert np.all(x[:, 2] <= cfg.max_approach_up + 1e-9)
+
+
+def test_proposals_are_clear_for_the_motion_planner_too():
+    """The sampler and the arm's planner check the same gripper: a proposal never fails the planner's gripper test."""
+    from robot.kinematics import GraspRow
+    from robot.motion_planning import MotionPlannerConfig
+
+    stem = vertical_cylinder_cloud((0.0, 0.0), 0.0045, 0.005, 0.092, caps=False)
+    bowl = cone_cloud(0.006, 0.056, 0.092, 0.165)
+    mug = vertical_cylinder_cloud((0.12, 0.05), 0.04, 0.0, 0.095)
+    pts, nrm, lab = scene(stem, bowl, mug)
+    grasps = AntipodalConfig().setup().propose(pts, nrm, None, lab == 1)
+    assert len(grasps) > 3
+    planner = MotionPlannerConfig().setup(pts)
+    for row in grasps:
+        g = GraspRow.from_array(row)
+        assert planner._check_gripper_at(g.pose, g, planner._excluded(g, lift=False, object_tree=None)) is None
+
+
+def test_proposer_registry_and_graspnet_error(tmp_path: Path):
+    assert type(proposer_config()).__name__ == "AntipodalConfig"
     with pytest.raises(ValueError, match="unknown grasp planner"):
-        make_planner("nope")
+        make_proposer("nope")
     with pytest.raises(ValueError, match="no option"):
-        make_planner("antipodal", nope=1)
+        make_proposer("antipodal", nope=1)
     with pytest.raises(GraspNetUnavailableError, match="pip install graspnetAPI") as err:
-        make_planner("graspnet", checkpoint=Path("/nonexistent/checkpoint-rs.tar"))
+        make_proposer("graspnet", checkpoint=Path("/nonexistent/checkpoint-rs.tar"))
     assert "checkpoint" in str(err.value) and "antipodal" in str(err.value)
     ckpt = tmp_path / "checkpoint-rs.tar"
     ckpt.write_bytes(b"")
     with pytest.raises(GraspNetUnavailableError, match="cannot import GraspNet"):
-        make_planner("graspnet", checkpoint=ckpt, baseline_dir=tmp_path)  # no graspnet-baseline there
+        make_proposer("graspnet", checkpoint=ckpt, baseline_dir=tmp_path)  # no graspnet-baseline there
 
 
-def test_camera_frame_planning_matches_the_world():
-    obj = box_cloud((0.0, 0.0, 0.03), (0.02, 0.05, 0.03))
-    pts, nrm, lab = scene(obj)
-    pts = pts + 1e-5 * np.random.default_rng(0).standard_normal(pts.shape)  # no exact ties on the grid
-    cfg = AntipodalConfig(num_samples=300)
-    pose = look_at_opencv([0.3, 0.2, 0.3], [0, 0, 0.03])
-    planner = make_planner("antipodal", sampler=cfg, visibility="none")
-    g = planner.plan(pts, nrm, None, pose, object_mask=lab == 1)
-    direct = cfg.setup().sample(pts, nrm, subset=np.flatnonzero(lab == 1))
-    assert len(g) == len(direct.grasps)
-    np.testing.assert_allclose(g, direct.grasps, atol=1e-9)  # the same grasps, through the camera frame
-
-
-def test_hemisphere_covers_more_than_one_view():
-    bar = box_cloud((0.0, 0.0, 0.015), (0.1, 0.015, 0.015))  # 20 cm bar along x, 3 cm thick
-    pts, nrm, lab = scene(bar)
-    planner = make_planner("antipodal", sampler=AntipodalConfig(num_samples=300))
-    end_view = look_at_opencv([0.45, 0.0, 0.1], [0, 0, 0.015])  # sees only the end face and the top
-    single = planner.plan(pts, nrm, None, end_view, object_mask=lab == 1)
+def test_hemisphere_views_look_at_the_centre_and_merge():
+    """View-based planners get the cloud once per virtual camera; the views' grasps merge by NMS."""
     poses = hemisphere_poses([0, 0, 0.015], 0.45, num_views=4, elevations_deg=(20.0, 50.0))
     assert poses.shape == (8, 4, 4)
     np.testing.assert_allclose(np.linalg.norm(poses[:, :3, 3] - [0, 0, 0.015], axis=1), 0.45)
     forward = poses[:, :3, 2]
     np.testing.assert_allclose(np.einsum("ij,ij->i", forward, ([0, 0, 0.015] - poses[:, :3, 3]) / 0.45), 1.0)
-    per_view = [planner.plan(pts, nrm, None, p, object_mask=lab == 1) for p in poses]
-    merged = plan_from_hemisphere(planner, pts, nrm, None, [0, 0, 0.015], 0.45, num_views=4,
-                                  elevations=(20.0, 50.0), object_mask=lab == 1)
-    assert sum(len(v) > 0 for v in per_view) >= 4  # several views contribute
-    assert len(merged) > max(len(grasp_nms(single)), 1) and len(merged) < sum(len(v) for v in per_view)
-    span = np.ptp(translations(merged)[:, 0])
-    assert span > 0.15  # grasps along the whole bar
-    assert np.all(np.diff(merged[:, 0]) <= 0)  # best first
+
+    class OneGraspPerView:
+        seen = []
+
+        def plan(self, points, normals, colors, camera_pose, object_mask=None):
+            self.seen.append(camera_pose)
+            k = len(self.seen)
+            # every view proposes the same grasp (a duplicate) and one of its own 5 cm further along x
+            return make_grasps([0.5, 0.1 * k / 8], 0.04, 0.02, 0.02, np.stack([np.eye(3)] * 2), [[0, 0, 0], [0.05 * k, 0, 0]])
+
+    planner = OneGraspPerView()
+    merged = plan_from_hemisphere(planner, np.zeros((1, 3)), None, None, [0, 0, 0.015], 0.45, num_views=4,
+                                  elevations=(20.0, 50.0))
+    assert len(planner.seen) == 8
+    assert len(merged) == 1 + 8 and np.all(np.diff(merged[:, 0]) <= 0)

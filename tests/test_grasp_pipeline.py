@@ -14,6 +14,7 @@ import torch
 from grasping.grasp_array import make_grasps
 from grasping.ranking import grasp_volume_median, points_in_grasp_volumes
 from grasping.scene import VirtualCamera, parse_query, relevancy_scale_search
+from robot.hardware.gripper import DEFAULT_GRIPPER
 
 # The paper's object/part queries (appendix table) for three scenes, with the object id and part name
 # they mean in our simulated scenes.
@@ -74,11 +75,13 @@ def test_points_in_grasp_volumes_agree_with_the_ranking_counts():
     R = np.eye(3)[None].repeat(3, 0)
     g = make_grasps(scores=1.0, widths=np.array([0.04, 0.02, 0.04]), heights=0.02, depths=0.02, rotations=R,
                     translations=np.array([[0, 0, 0], [0.02, 0, 0], [1, 1, 1]]))
-    inside = points_in_grasp_volumes(g, pts, finger_base=0.02)
-    _, counts = grasp_volume_median(g, pts, np.zeros(len(pts)), finger_base=0.02)
+    inside = points_in_grasp_volumes(g, pts)
+    _, counts = grasp_volume_median(g, pts, np.zeros(len(pts)))
     assert [len(i) for i in inside] == counts.tolist() and counts[2] == 0 and counts[0] > counts[1] > 0
     local = pts[inside[0]]
-    assert np.all(np.abs(local[:, 1]) <= 0.02 + 1e-9) and np.all((local[:, 0] >= -0.02 - 1e-9) & (local[:, 0] <= 0.02 + 1e-9))
+    pad = DEFAULT_GRIPPER.pad_length
+    assert np.all(np.abs(local[:, 1]) <= 0.02 + 1e-9) and np.all((local[:, 0] >= 0.02 - pad - 1e-9) & (local[:, 0] <= 0.02 + 1e-9))
+    assert np.all(np.abs(local[:, 2]) <= DEFAULT_GRIPPER.finger_width / 2 + 1e-9)
 
 
 def test_conditional_part_query_normalises_over_the_object():

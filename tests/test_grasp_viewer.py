@@ -25,29 +25,31 @@ from rich.console import Console
 
 from grasping.grasp_array import make_grasps, rotation_about
 from grasping.grasp_viewer import (CLOUD_NODE, GRASP_NODE_PREFIX, MASK_NODE, GraspViewerCliArgs, GraspViewerConfig,
-                                   GripperGeometry, _colormap, gripper_mesh, load_scene, main, rerank)
+                                   _colormap, gripper_mesh, load_scene, main, rerank)
 from grasping.ranking import RankedGrasps, RankingConfig
+from robot.hardware.gripper import DEFAULT_GRIPPER
 
 torch.set_num_threads(1)
 
 
 # -- fast ---------------------------------------------------------------------------------------
 def test_gripper_mesh_sits_on_the_grasp_frame():
+    """The drawn gripper is the robot's: its boxes, open for the grasp, in the grasp's frame."""
     R = rotation_about([0.3, -0.5, 1.0], 0.8)
     t = np.array([0.1, -0.05, 0.2])
     width, height, depth = 0.05, 0.02, 0.03
-    geo = GripperGeometry()
+    geo = DEFAULT_GRIPPER
     verts, faces = gripper_mesh(make_grasps(0.7, width, height, depth, R[None], t[None])[0], geo)
-    assert verts.shape == (32, 3) and faces.shape == (48, 3) and faces.max() == 31
+    boxes = geo.grasp_boxes(width, depth)
+    assert verts.shape == (8 * len(boxes), 3) and faces.shape == (12 * len(boxes), 3) and faces.max() == 8 * len(boxes) - 1
     local = (verts - t) @ R  # back into the grasp frame: x approach, y closing, z height
-    fingers = local[:16]
-    assert np.isclose(np.abs(fingers[:, 1]).min(), width / 2)  # inner faces at +-width/2
-    assert np.isclose(np.abs(fingers[:, 1]).max(), width / 2 + geo.finger_width)
-    assert np.isclose(fingers[:, 0].max(), depth) and np.isclose(fingers[:, 0].min(), -geo.finger_base)
-    assert np.isclose(np.abs(fingers[:, 2]).max(), height / 2)
-    assert np.isclose(local[:, 0].min(), -geo.finger_base - geo.finger_width - geo.stem_length)  # stem points back
+    pads = np.concatenate([local[8 * i: 8 * i + 8] for i, b in enumerate(boxes) if "pad" in b.name])
+    assert np.isclose(np.abs(pads[:, 1]).min(), geo.opening(width) / 2)  # inner faces at the approach opening
+    assert np.isclose(pads[:, 0].max(), depth) and np.isclose(pads[:, 0].min(), depth - geo.pad_length)
+    assert np.isclose(np.abs(pads[:, 2]).max(), geo.finger_width / 2)
+    assert np.isclose(local[:, 0].min(), depth - geo.flange_to_fingertips)  # the body reaches back to the flange
     # every box is closed and its triangles face outwards
-    for b in range(4):
+    for b in range(len(boxes)):
         v, f = verts[8 * b: 8 * b + 8], faces[12 * b: 12 * b + 12] - 8 * b
         centre = v.mean(axis=0)
         normals = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])

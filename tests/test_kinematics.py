@@ -68,7 +68,7 @@ def test_fk_ik_round_trip_200_random_poses():
 def test_world_base_transform():
     q = np.array([0.3, -1.2, 1.0, -0.5, 1.4, 0.7])
     moved = RobotSetup(base_position=(0.1, 0.2, 0.3), base_yaw_deg=90.0)
-    expected = translation((0.1, 0.2, 0.3)) @ rot_z(math.pi / 2) @ fk_flange_base(q) @ translation((0, 0, 0.15))
+    expected = translation((0.1, 0.2, 0.3)) @ rot_z(math.pi / 2) @ fk_flange_base(q) @ translation((0, 0, moved.gripper.flange_to_fingertips))
     np.testing.assert_allclose(moved.fk_tcp(q), expected, atol=1e-12)
 
 
@@ -120,17 +120,21 @@ def test_unreachable_pose_has_no_solution():
 
 
 def test_grasp_frame_to_tcp_convention():
-    """tcp z = grasp approach, tcp y = jaw axis, TCP on the grasp centre; the row round-trips."""
+    """tcp z = grasp approach, tcp y = jaw axis, TCP between the fingertips (``depth`` beyond the grasp centre)
+    at the gripper's flange-to-fingertip offset; the row round-trips."""
     setup = RobotSetup()
     row = make_grasp_row([0.05, -0.1, 0.04], approach=[0.3, 0.1, -1.0], jaw_axis=[0, 1, 0], width=0.03)
     grasp = GraspRow.from_array(row)
     np.testing.assert_allclose(grasp.to_array(), row, atol=1e-12)
-    T_tcp = setup.tcp_from_grasp(grasp.pose)
+    T_tcp = setup.tcp_from_grasp(grasp.pose, grasp.depth)
     np.testing.assert_allclose(T_tcp[:3, 2], grasp.approach, atol=1e-12)
     np.testing.assert_allclose(T_tcp[:3, 1], grasp.rotation[:, 1], atol=1e-12)
-    np.testing.assert_allclose(T_tcp[:3, 3], grasp.center, atol=1e-12)
+    np.testing.assert_allclose(T_tcp[:3, 3], grasp.center + grasp.depth * grasp.approach, atol=1e-12)
+    assert setup.tcp_offset == pytest.approx(setup.gripper.flange_to_fingertips)
     q = setup.ik_nearest(T_tcp, np.array(setup.home_q), flip=False)
-    np.testing.assert_allclose(setup.fk_grasp(q), grasp.pose, atol=1e-7)
+    np.testing.assert_allclose(setup.fk_grasp(q, grasp.depth), grasp.pose, atol=1e-7)
+    flange = setup.fk_flange(q)
+    np.testing.assert_allclose(np.linalg.norm(flange[:3, 3] - T_tcp[:3, 3]), setup.tcp_offset, atol=1e-7)
 
 
 def test_grasp_row_validation_and_orthonormalisation():

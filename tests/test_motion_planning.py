@@ -10,8 +10,8 @@ from robot.motion_planning import GraspPlanner, MotionPlannerConfig, make_grasp_
 
 HOME = np.array(RobotSetup().home_q)
 # Robot-side start for the wall scenes: TCP 35 cm up, pointing down, 25 cm in front of the base.
-ROBOT_SIDE = RobotSetup().ik_nearest(RobotSetup().tcp_from_grasp(GraspRow.from_array(
-    make_grasp_row([-0.3, 0.0, 0.35], [0, 0, -1], [0, 1, 0])).pose), HOME)
+_SIDE_GRASP = GraspRow.from_array(make_grasp_row([-0.3, 0.0, 0.35], [0, 0, -1], [0, 1, 0]))
+ROBOT_SIDE = RobotSetup().ik_nearest(RobotSetup().tcp_from_grasp(_SIDE_GRASP.pose, _SIDE_GRASP.depth), HOME)
 WALL_X = -0.12
 
 
@@ -35,7 +35,7 @@ def test_top_down_grasp_at_table_centre_is_feasible():
     assert plan.feasible, plan.reason
     assert plan.reason == "ok"
     assert plan.waypoints.shape == (3, 6)
-    assert plan.open_width == pytest.approx(0.05)
+    assert plan.open_width == pytest.approx(0.04 + RobotSetup().gripper.open_clearance)
 
 
 def test_pre_and_post_grasp_geometry():
@@ -45,9 +45,10 @@ def test_pre_and_post_grasp_geometry():
     g = GraspRow.from_array(row)
     setup = RobotSetup()
     tcp = setup.fk_tcp(plan.waypoints)
-    np.testing.assert_allclose(tcp[1, :3, 3], g.center, atol=1e-7)
-    np.testing.assert_allclose(tcp[0, :3, 3], g.center - 0.05 * g.approach, atol=1e-7)  # 5 cm back along the approach
-    np.testing.assert_allclose(tcp[2, :3, 3], g.center + [0, 0, 0.10], atol=1e-7)  # 10 cm up in world z
+    tips = g.center + g.depth * g.approach  # the TCP is midway between the fingertips
+    np.testing.assert_allclose(tcp[1, :3, 3], tips, atol=1e-7)
+    np.testing.assert_allclose(tcp[0, :3, 3], tips - 0.05 * g.approach, atol=1e-7)  # 5 cm back along the approach
+    np.testing.assert_allclose(tcp[2, :3, 3], tips + [0, 0, 0.10], atol=1e-7)  # 10 cm up in world z
     for T in tcp:  # same orientation throughout; the TCP z is the approach
         np.testing.assert_allclose(T[:3, 2], g.approach, atol=1e-7)
     # The path is the joint-space straight line through the three configurations.
@@ -66,8 +67,8 @@ def test_wrist_flip_gives_the_same_plan_set():
     g = GraspRow.from_array(row)
     flipped = GraspRow(g.score, g.width, g.height, g.depth, g.rotation @ np.diag([1.0, -1.0, -1.0]), g.center, g.object_id)
     setup = RobotSetup()
-    a = setup.ik_all(setup.tcp_from_grasp(g.pose))
-    b = setup.ik_all(setup.tcp_from_grasp(flipped.pose))
+    a = setup.ik_all(setup.tcp_from_grasp(g.pose, g.depth))
+    b = setup.ik_all(setup.tcp_from_grasp(flipped.pose, flipped.depth))
     assert len(a) == len(b) == 16
     key = lambda s: tuple(np.round(np.mod(s + 1e-7, 2 * np.pi), 5))  # noqa: E731
     assert sorted(map(key, a)) == sorted(map(key, b))

@@ -119,7 +119,7 @@ def top_down_plan(q_start=HOME):
 def test_connect_sets_the_tcp_and_verifies_kinematics():
     driver, control, receive, _ = make_driver()
     with driver:
-        assert control.calls[0] == ("setTcp", ([0.0, 0.0, 0.15, 0.0, 0.0, 0.0],))
+        assert control.calls[0] == ("setTcp", ([0.0, 0.0, SETUP.gripper.flange_to_fingertips, 0.0, 0.0, 0.0],))
     receive = FakeReceive()
     receive.tcp_error = np.array([0.0, 0.01, 0.0])  # the controller disagrees with our FK by 1 cm
     bad = URDriverConfig(robot_ip="x").setup(control_factory=lambda ip: FakeControl(receive), receive_factory=lambda ip: receive)

@@ -13,11 +13,9 @@ jaws; a real slip loses centimetres.
 
 Grasp geometry (``DESIGN.md``): rotation columns x = approach, y = closing axis, z = finger
 height; t = grasp centre; the fingertips reach ``depth`` past t along the approach. The simulated
-gripper's shape is fixed (:class:`~robot.sim.mujoco_scene.GripperConfig`): its fingers are 6 cm
-long, so their base sits at ``depth - 6 cm``, at or behind graspnetAPI's -2 cm for every depth up to
-4 cm: the simulated palm never comes closer to the object than the grasp model and the motion
-planner assume. The row's ``height`` and ``object_id`` are not used; the jaw opens to
-``min(max_opening, width + open_margin)``.
+gripper is the robot's :class:`~robot.hardware.gripper.ParallelGripper` (its geoms are that description's
+boxes), the same shape the grasp proposals and the motion planner check. The row's ``height`` and
+``object_id`` are not used; the jaw opens to the gripper's ``opening(width)``.
 
 Before simulating, a grasp is refused (``rejected``) if the open gripper would dip into the table
 at the pre-grasp or grasp pose, or if its width exceeds the jaw's opening.
@@ -32,7 +30,9 @@ from typing import Any, Dict, List, Optional, Tuple
 import mujoco
 import numpy as np
 
-from robot.sim.mujoco_scene import GripperConfig, MujocoSceneConfig, SimWorld, build_world, settle
+from robot.hardware.gripper import ParallelGripper
+from robot.hardware.protocol import DEFAULT_PROTOCOL, GraspProtocol
+from robot.sim.mujoco_scene import MujocoSceneConfig, SimWorld, build_world, settle
 from robot.sim.scene import Scene
 
 GRASP_ROW_LENGTH = 17
@@ -46,10 +46,8 @@ class GraspExecutionConfig:
     physics: MujocoSceneConfig = field(default_factory=MujocoSceneConfig)
     settle_time: float = 0.5
     """Seconds the objects rest (gripper parked) before the gripper appears."""
-    pregrasp_distance: float = 0.05
-    """Pre-grasp: this far back along the approach (paper: 5 cm)."""
-    open_margin: float = 0.02
-    """Added to the grasp width when opening (total, both sides), capped at the max opening."""
+    protocol: GraspProtocol = field(default_factory=lambda: DEFAULT_PROTOCOL)
+    """Pre-grasp distance and lift height."""
     table_margin: float = 0.003
     """A gripper geom may dip this far below the table top before a grasp is rejected (m)."""
     approach_time: float = 0.5
@@ -59,8 +57,6 @@ class GraspExecutionConfig:
     close_still_time: float = 0.06
     """Closing ends once both fingers have moved slower than ``close_still_speed`` this long."""
     close_still_speed: float = 0.004
-    lift_height: float = 0.10
-    """Post-grasp: this far up in world z (paper: 10 cm)."""
     lift_time: float = 1.0
     hold_time: float = 1.0
     success_height: float = 0.095
@@ -146,26 +142,20 @@ class GraspOutcome:
 
 
 def gripper_boxes(
-    rotation: np.ndarray, origin: np.ndarray, opening: float, g: GripperConfig
+    rotation: np.ndarray, origin: np.ndarray, opening: float, g: ParallelGripper
 ) -> List[Tuple[str, np.ndarray, np.ndarray]]:
-    """(name, world centre, half extents) of the gripper's boxes, all axis-aligned with ``rotation``."""
-    L, pl, pt, ft, pw = g.finger_length, g.pad_length, g.pad_thickness, g.finger_thickness, g.pad_width
-    q, link_t = opening / 2, ft - pt
-    local = [("palm", np.array([-(L + g.palm_half[0]), 0.0, 0.0]), np.asarray(g.palm_half, float))]
-    for side, s in zip(SIDES, (-1, 1)):
-        link_centre = np.array([-L / 2, s * (q + pt + link_t / 2), 0.0])
-        local.append((f"{side} finger", link_centre, np.array([L / 2, link_t / 2, pw / 2])))
-        local.append((f"{side} pad", np.array([-pl / 2, s * (q + pt / 2), 0.0]), np.array([pl / 2, pt / 2, pw / 2])))
-    return [(name, origin + rotation @ c, half) for name, c, half in local]
+    """(name, world centre, half extents) of the gripper's boxes (fingertip frame at ``origin``), all
+    axis-aligned with ``rotation``."""
+    return [(b.name, origin + rotation @ b.center, b.half) for b in g.boxes(opening)]
 
 
 def lowest_gripper_point(pose: GraspPose, config: GraspExecutionConfig) -> Tuple[float, str, str]:
     """(lowest z, geom, which pose) of the open gripper at the pre-grasp and grasp poses."""
-    g = config.physics.gripper
+    g = config.physics.gripper.geometry
     opening = jaw_opening(pose, config)
     tips = pose.fingertips()
     best = (np.inf, "", "")
-    for which, origin in (("grasp", tips), ("pre-grasp", tips - config.pregrasp_distance * pose.approach)):
+    for which, origin in (("grasp", tips), ("pre-grasp", tips - config.protocol.pre_grasp_distance * pose.approach)):
         for name, centre, half in gripper_boxes(pose.rotation, origin, opening, g):
             z = float(centre[2] - np.abs(pose.rotation[2]) @ half)
             if z < best[0]:
@@ -185,7 +175,7 @@ def table_rejection(pose: GraspPose, config: GraspExecutionConfig) -> Optional[s
 
 
 def width_rejection(pose: GraspPose, config: GraspExecutionConfig) -> Optional[str]:
-    g = config.physics.gripper
+    g = config.physics.gripper.geometry
     if pose.width > g.max_opening:
         return f"grasp width {pose.width * 1000:.0f} mm exceeds the gripper's {g.max_opening * 1000:.0f} mm opening"
     return None
@@ -197,7 +187,7 @@ def pre_check(pose: GraspPose, config: GraspExecutionConfig) -> Optional[str]:
 
 
 def jaw_opening(pose: GraspPose, config: GraspExecutionConfig) -> float:
-    return float(min(config.physics.gripper.max_opening, max(pose.width, 0.0) + config.open_margin))
+    return config.physics.gripper.geometry.opening(pose.width)
 
 
 # --- simulation ---------------------------------------------------------------------------------
@@ -320,7 +310,7 @@ def execute_grasp(
 
     opening = jaw_opening(pose, config)
     tips = pose.fingertips()
-    pre = tips - config.pregrasp_distance * pose.approach
+    pre = tips - config.protocol.pre_grasp_distance * pose.approach
     run = _Run(world, pose, config)
     run.place(pre, opening / 2)
     overlap = run.overlaps()
@@ -329,7 +319,7 @@ def execute_grasp(
     run.move(pre, tips, config.approach_time)
     run.recording = True
     run.close(opening / 2)
-    lift_to = tips + np.array([0.0, 0.0, config.lift_height])
+    lift_to = tips + np.array([0.0, 0.0, config.protocol.lift_height])
     run.move(tips, lift_to, config.lift_time)
     run.hold(config.hold_time)
 

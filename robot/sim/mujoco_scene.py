@@ -1,5 +1,5 @@
 """A scene as a MuJoCo model: the table, every object as a free body of convex geoms, and a
-parallel-jaw gripper shaped like a Robotiq 2F-85.
+parallel-jaw gripper built from the robot's gripper description (:mod:`robot.hardware.gripper`).
 
 Why it is built this way:
 
@@ -37,6 +37,7 @@ from xml.sax.saxutils import quoteattr
 import mujoco
 import numpy as np
 
+from robot.hardware.gripper import GripperBox, ParallelGripper
 from robot.sim.primitives import Primitive
 from robot.sim.scene import Scene
 
@@ -45,22 +46,11 @@ PARK_POSITION = (0.0, 0.0, 1.0)
 
 
 @dataclass
-class GripperConfig:
-    """Geometry and servo of the parallel-jaw gripper (2F-85-like)."""
+class GripperPhysics:
+    """The simulated gripper: its shape is the robot's :class:`~robot.hardware.gripper.ParallelGripper`
+    (``geometry``: every geom is one of its boxes), the rest is physics that only the simulator needs."""
 
-    max_opening: float = 0.085
-    """Largest distance between the pads' inner faces (m)."""
-    finger_length: float = 0.06
-    """From the palm's face to the fingertip along the approach (m)."""
-    pad_length: float = 0.04
-    """Length of the friction pad at the fingertip, along the approach (m)."""
-    pad_width: float = 0.022
-    """Pad extent along the finger-height axis z (m)."""
-    pad_thickness: float = 0.003
-    finger_thickness: float = 0.008
-    """Link plus pad, along the closing axis (m)."""
-    palm_half: Tuple[float, float, float] = (0.03, 0.055, 0.03)
-    """Half extents of the palm box behind the fingers, in the fingertip frame (m)."""
+    geometry: ParallelGripper = field(default_factory=ParallelGripper)
     palm_mass: float = 2.0
     palm_inertia: float = 0.05
     """Palm rotational inertia (kg m^2, each principal axis). Far above a bare gripper's: it stands
@@ -114,7 +104,7 @@ class MujocoSceneConfig:
     """Multiple contact points for general convex pairs (box finger on a cylinder, a frustum on a
     box), so pads hold objects on patches rather than single points."""
     mesh_segments: int = 16
-    gripper: GripperConfig = field(default_factory=GripperConfig)
+    gripper: GripperPhysics = field(default_factory=GripperPhysics)
 
 
 @dataclass
@@ -223,29 +213,33 @@ def _object_mass(kind: str, scale: float, volumes: List[float], config: MujocoSc
 # --- the MJCF -----------------------------------------------------------------------------------
 
 
-def _finger_xml(g: GripperConfig, side: str, sign: int) -> str:
-    """Body frame on the pad's inner face; the slide joint moves it outward along ``sign * y``."""
-    L, pl, pw, pt = g.finger_length, g.pad_length, g.pad_width, g.pad_thickness
-    link_t = g.finger_thickness - pt
-    joint = _el("joint", name=f"finger_{side}", type="slide", axis=(0, sign, 0), range=(0, g.max_opening / 2),
+def _box_geom(box: GripperBox, name: str, **attrs: Any) -> str:
+    return _el("geom", name=name, type="box", size=box.half, pos=box.center, **attrs)
+
+
+def _finger_xml(g: GripperPhysics, side: str, sign: int) -> str:
+    """Body frame on the pad's inner face (the geometry's boxes at zero opening); the slide joint moves it
+    outward along ``sign * y`` by half the opening, which puts the geoms exactly on the open gripper's boxes."""
+    geo = g.geometry
+    boxes = {b.name: b for b in geo.boxes(0.0)}
+    joint = _el("joint", name=f"finger_{side}", type="slide", axis=(0, sign, 0), range=(0, geo.max_opening / 2),
                 solreflimit=(0.004, 1), armature=g.finger_armature, damping=1.0)
-    link = _el("geom", name=f"finger_{side}_link", type="box", size=(L / 2, link_t / 2, pw / 2),
-               pos=(-L / 2, sign * (pt + link_t / 2), 0), mass=0.8 * g.finger_mass, class_="gripper",
-               friction=g.link_friction)
-    pad = _el("geom", name=f"finger_{side}_pad", type="box", size=(pl / 2, pt / 2, pw / 2),
-              pos=(-pl / 2, sign * pt / 2, 0), mass=0.2 * g.finger_mass, class_="pad")
+    link = _box_geom(boxes[f"{side} finger"], f"finger_{side}_link", mass=0.8 * g.finger_mass, class_="gripper",
+                     friction=g.link_friction)
+    pad = _box_geom(boxes[f"{side} finger pad"], f"finger_{side}_pad", mass=0.2 * g.finger_mass, class_="pad")
     return _el("body", joint + link + pad, name=f"finger_{side}", gravcomp=1.0)
 
 
-def _gripper_xml(g: GripperConfig) -> str:
-    palm_centre = (-(g.finger_length + g.palm_half[0]), 0, 0)
+def _gripper_xml(g: GripperPhysics) -> str:
+    boxes = {b.name: b for b in g.geometry.boxes(0.0)}
     target = _el("body", _el("site", name="gripper_target", size=0.004, rgba=(1, 0, 0, 0.5)),
                  name="gripper_target", mocap="true", pos=PARK_POSITION)
     palm = _el(
         "body",
         _el("freejoint", name="palm")
-        + _el("inertial", pos=palm_centre, mass=g.palm_mass, diaginertia=[g.palm_inertia] * 3)
-        + _el("geom", name="palm", type="box", size=g.palm_half, pos=palm_centre, class_="gripper")
+        + _el("inertial", pos=boxes["palm"].center, mass=g.palm_mass, diaginertia=[g.palm_inertia] * 3)
+        + _box_geom(boxes["palm"], "palm", class_="gripper")
+        + _box_geom(boxes["body"], "gripper_body", class_="gripper")
         + _el("site", name="fingertips", size=0.003, rgba=(0, 1, 0, 0.5))
         + _finger_xml(g, "left", -1)
         + _finger_xml(g, "right", 1),
@@ -254,8 +248,8 @@ def _gripper_xml(g: GripperConfig) -> str:
     return target + "\n    " + palm
 
 
-def _finger_actuator(g: GripperConfig, side: str) -> str:
-    half = g.max_opening / 2
+def _finger_actuator(g: GripperPhysics, side: str) -> str:
+    half = g.geometry.max_opening / 2
     return _el("position", name=f"finger_{side}", joint=f"finger_{side}", kp=g.finger_kp, kv=g.finger_kv,
                ctrlrange=(-half, half), forcerange=(-g.grip_force, g.grip_force))
 
@@ -340,7 +334,7 @@ def build_world(scene: Scene, config: Optional[MujocoSceneConfig] = None) -> Sim
     left, right = (
         frozenset(model.geom(f"finger_{side}_{piece}").id for piece in ("link", "pad")) for side in ("left", "right")
     )
-    gripper = frozenset(left | right | {model.geom("palm").id})
+    gripper = frozenset(left | right | {model.geom("palm").id, model.geom("gripper_body").id})
     bodies = {o.id: model.body(o.id).id for o in scene.objects}
     world = SimWorld(model, data, xml, geom_parts, bodies, (left, right), gripper, config)
     park_gripper(world)
@@ -355,7 +349,7 @@ def park_gripper(world: SimWorld) -> None:
     d.qpos[adr + 3 : adr + 7] = (1, 0, 0, 0)
     d.mocap_pos[world.mocap_index] = PARK_POSITION
     d.mocap_quat[world.mocap_index] = (1, 0, 0, 0)
-    half_open = world.config.gripper.max_opening / 2
+    half_open = world.config.gripper.geometry.max_opening / 2
     for side in ("left", "right"):
         d.qpos[world.joint_qpos_adr(f"finger_{side}")] = half_open
         d.ctrl[m.actuator(f"finger_{side}").id] = half_open
