@@ -1,1 +1,1 @@
-"""Benchmarks run on demand: the paper's evaluation and speed measurements."""
+"""Speed benchmarks, run on demand from the repository (``python -m benchmarks.NAME``); not installed."""

@@ -59,7 +59,7 @@ def main() -> None:
                         help="which (ranking, scaling) pairs to train, T/F each, comma-separated (default: all four)")
     args = parser.parse_args()
 
-    from benchmarks.geometry_metrics import evaluate_views
+    from lerftogo_eval.geometry_metrics import evaluate_views
     from robot.sim.capture import SimCaptureConfig, run_sim_capture
 
     rows = []

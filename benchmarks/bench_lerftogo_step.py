@@ -75,7 +75,7 @@ def main() -> None:
                     torch.cuda.synchronize()
                 if step >= args.warmup:
                     times[name].append(time.perf_counter() - t0)
-        from benchmarks.geometry_metrics import evaluate_views
+        from lerftogo_eval.geometry_metrics import evaluate_views
 
         quality = {name: evaluate_views(t.pipeline, capture, "train", max_views=4) for name, t in (("lerftogo", ours), ("nerfacto", stock))}
     med = {k: statistics.median(v) for k, v in times.items()}

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from benchmarks.suite import SuiteError, load_suite
+from lerftogo_eval.suite import SuiteError, load_suite
 
 MUG_QUERY = {"scene": "mugs", "object": "blue mug", "part": "handle", "expect_object": "blue_mug", "expect_part": "handle"}
 
@@ -73,7 +73,7 @@ def test_suite_loader_keeps_skipped_queries_and_aliases(tmp_path: Path) -> None:
 
 
 def test_bad_cli_input_exits_2_with_one_sentence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from benchmarks.lerftogo_bench import BenchConfig, main
+    from lerftogo_eval.bench import BenchConfig, main
 
     monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
     for kwargs, message in [({"suite": "no_such_suite"}, "no suite 'no_such_suite'"),
@@ -92,7 +92,7 @@ def test_bad_cli_input_exits_2_with_one_sentence(tmp_path: Path, monkeypatch: py
 
 
 def test_judging_rule_on_hand_built_grasps(mugs_capture: Path) -> None:
-    from benchmarks.judging import judge_grasps
+    from lerftogo_eval.judging import judge_grasps
     from grasping.ground_truth_scene import GroundTruthSceneConfig
     from robot.motion_planning import make_grasp_row
 
@@ -181,7 +181,7 @@ def test_bench_smoke_oracle_report_and_resume(tmp_path: Path, fake_llm: str, mon
     """The smoke suite on the ground-truth scene (< 1 min here), then a rerun that resumes."""
     import torch
 
-    from benchmarks.lerftogo_bench import BenchConfig, main
+    from lerftogo_eval.bench import BenchConfig, main
 
     torch.set_num_threads(1)
     monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
@@ -242,7 +242,7 @@ def test_bench_smoke_oracle_report_and_resume(tmp_path: Path, fake_llm: str, mon
 
 
 def test_demo_maps_its_query_to_the_scene_and_rejects_bad_input(tmp_path: Path) -> None:
-    from benchmarks.demo import DemoConfig, _expectation, main
+    from lerftogo_eval.demo import DemoConfig, _expectation, main
     from robot.sim.scene import load_scene
 
     mugs = load_scene("mugs")

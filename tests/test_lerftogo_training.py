@@ -15,7 +15,7 @@ LOAD_AND_EVALUATE = """
 import json, sys
 from pathlib import Path
 from nerfstudio.utils.eval_utils import eval_setup
-from benchmarks.geometry_metrics import evaluate_views
+from lerftogo_eval.geometry_metrics import evaluate_views
 _, pipeline, ckpt, step = eval_setup(Path(sys.argv[1]), test_mode="inference")
 m = evaluate_views(pipeline, Path(sys.argv[2]), "train", max_views=4)
 print("RESULT" + json.dumps({"step": step, "psnr": m.psnr, "depth": m.depth_median_abs_error_m, "ckpt": str(ckpt)}))
@@ -23,7 +23,7 @@ print("RESULT" + json.dumps({"step": step, "psnr": m.psnr, "depth": m.depth_medi
 
 
 def test_cpu_preset_trains_and_reloads(tmp_path: Path):
-    from benchmarks.geometry_metrics import evaluate_views
+    from lerftogo_eval.geometry_metrics import evaluate_views
     from lerftogo_method.lerftogo_config import lerftogo_cpu_config  # before nerfstudio.utils.writer (import cycle)
     from nerfstudio.utils import writer
     from robot.sim.capture import SimCaptureConfig, run_sim_capture

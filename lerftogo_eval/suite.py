@@ -86,9 +86,7 @@ class BenchSuite:
 
 
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
-"""The shipped suites (package data). Found beside this file rather than through ``importlib.resources``:
-open3d's ``dash`` dependency installs a top-level ``benchmarks`` package of its own, which
-``resources.files("benchmarks")`` can resolve to instead of ours."""
+"""The shipped suites (package data, beside this module)."""
 
 
 def shipped_suite_names() -> List[str]:

@@ -3,7 +3,7 @@
 Percentages are over every run query of a variant (skipped suite entries excluded). The three numbers of
 the paper's Table I:
 
-* correct object: the selected grasp lies on the expected object (see :mod:`benchmarks.judging`);
+* correct object: the selected grasp lies on the expected object (see :mod:`lerftogo_eval.judging`);
 * correct part: ... and on the expected part;
 * successfully lifted: the grasp was executed in MuJoCo, the held object rose (the execution module's
   criterion: >= 9.5 cm of the 10 cm lift at its centre of mass, still between both fingers), it is the
@@ -16,12 +16,18 @@ none is feasible it is the top-ranked one (``judged`` says which).
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import platform
 import tempfile
+from collections import Counter
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Optional
 
-__all__ = ["PAPER", "VARIANTS", "markdown", "summarize", "write_atomic"]
+from lerftogo_eval.funnel import FUNNEL_STAGES
+from lerftogo_eval.plan import RunPlan, versions
+
+__all__ = ["PAPER", "VARIANTS", "build_report", "markdown", "summarize", "write_atomic", "write_report"]
 
 VARIANTS: Dict[str, str] = {
     "lerftogo": "LERF-TOGO, human-provided part",
@@ -29,6 +35,7 @@ VARIANTS: Dict[str, str] = {
     "geometric-only": "(b) geometric only: the planner's most confident grasp on the object mask",
     "single-scale": "(c) single-scale language field (ConceptFusion-like)",
     "llm-part": "LLM-provided part (object and part from the task)",
+    "gt-part": "ground-truth part relevancy (1 on the expected part, 0 elsewhere): the geometric ceiling",
 }
 """Variant name -> what it is."""
 
@@ -83,8 +90,15 @@ def summarize(records: Iterable[Dict[str, Any]], variants: Iterable[str],
             continue
         mine = [r for r in records if r["variant"] == v]
         scenes = list(dict.fromkeys(r["scene"] for r in mine))
+        stages = Counter((r.get("funnel") or {}).get("stage", "not judged") for r in mine)
+        kinds: Dict[str, List[Dict[str, Any]]] = {}
+        for r in mine:
+            if r.get("expect_kind") and r.get("expect_part"):
+                kinds.setdefault(f"{r['expect_kind']} / {r['expect_part']}", []).append(r)
         out[v] = {"description": VARIANTS.get(v, v), "overall": _stats(mine),
-                  "per_scene": {s: _stats([r for r in mine if r["scene"] == s]) for s in scenes}}
+                  "per_scene": {s: _stats([r for r in mine if r["scene"] == s]) for s in scenes},
+                  "funnel": {st: stages.get(st, 0) for st in FUNNEL_STAGES + ("not judged",) if stages.get(st, 0) or st in FUNNEL_STAGES},
+                  "per_kind_part": {k: _stats(rs) for k, rs in sorted(kinds.items())}}
         if v in PAPER:
             out[v]["paper_percent"] = PAPER[v]
     return out
@@ -142,6 +156,24 @@ def markdown(report: Dict[str, Any]) -> str:
         lines += ["", "The paper's single-scale figures are its ConceptFusion comparison (OpenCLIP ViT-H/14 fused "
                       "point cloud), the closest it reports to our single-scale ablation "
                       f"({h.get('single_scale_m')} m for every object and part query).", ""]
+    ran = [v for v in summary if "overall" in summary[v]]
+    if ran:
+        lines += ["## Failure funnel", "", "First stage at which the expected part was lost, per variant "
+                  "(lerftogo_eval.funnel; counts of queries):", "",
+                  "| stage | " + " | ".join(ran) + " |", "|---" * (len(ran) + 1) + "|"]
+        for st in FUNNEL_STAGES + ("not judged",):
+            counts = [summary[v]["funnel"].get(st) for v in ran]
+            if st == "not judged" and not any(counts):
+                continue
+            lines.append(f"| {st} | " + " | ".join(str(c or 0) for c in counts) + " |")
+        lines.append("")
+    if "overall" in main and main.get("per_kind_part"):
+        lines += ["## Per kind and part (LERF-TOGO)", "", "| kind / part | queries | correct object | correct part | "
+                  "successfully lifted |", "|---|---|---|---|---|"]
+        for k, st in main["per_kind_part"].items():
+            lines.append(f"| {k} | {st['queries']} | {_pct(st, 'correct_object')} | {_pct(st, 'correct_part')} | "
+                         f"{_pct(st, 'lifted')} |")
+        lines.append("")
     if "overall" in main:
         lines += ["## Per scene (LERF-TOGO, human-provided part)", "",
                   "| scene | queries | correct object | correct part | successfully lifted | wall time (s): total "
@@ -167,7 +199,8 @@ def markdown(report: Dict[str, Any]) -> str:
                     cells.append("–" if st is None else " / ".join(str(st["counts"][m]) for m in METRICS) + f" of {st['queries']}")
                 lines.append(f"| {s} | " + " | ".join(cells) + " |")
         lines += ["", "## Per query (LERF-TOGO)", "",
-                  "| scene | query | object | part | lifted | held | score (sem / geom) | note |", "|---|---|---|---|---|---|---|---|"]
+                  "| scene | query | object | part | lifted | lost at | held | score (sem / geom) | note |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for r in report["queries"]:
             if r["variant"] != "lerftogo":
                 continue
@@ -178,8 +211,10 @@ def markdown(report: Dict[str, Any]) -> str:
             note = r.get("error") or (ex.get("reason") if ex else "") or ""
             if r.get("judged") and r["judged"] != "selected":
                 note = f"{note}; judged the top-ranked grasp (none feasible)".lstrip("; ")
+            fun = r.get("funnel") or {}
+            lost = "–" if fun.get("stage") in (None, "none") else f"{fun['stage']}: {fun.get('detail', '')}"
             lines.append(f"| {r['scene']} | {r['object']}; {r['part']} | {_yes(r['correct_object'])} | "
-                         f"{_yes(r['correct_part'])} | {_yes(r['success'])} | {held} | {score} | {note} |")
+                         f"{_yes(r['correct_part'])} | {_yes(r['success'])} | {lost} | {held} | {score} | {note} |")
         lines.append("")
     figures = [(s, info["figure"]) for s, info in report["scenes"].items() if info.get("figure")]
     if figures:
@@ -187,3 +222,50 @@ def markdown(report: Dict[str, Any]) -> str:
                                     "(green lifted, orange not lifted, red none feasible), next grasps grey.", ""]
         lines += [f"![{s}]({f})" for s, f in figures] + [""]
     return "\n".join(lines)
+
+
+def build_report(plan: RunPlan, results: Dict[str, Dict[str, Any]], resumed: List[str], started: str) -> Dict[str, Any]:
+    c = plan.config
+    records = [r for s in plan.suite.scenes if s in results for r in results[s]["queries"]]
+    sources = sorted({results[s]["feature_source"] for s in results})
+    uses_clip = any("openclip" in s.lower() for s in sources)
+    if c.field == "oracle":
+        note = ("ORACLE features on the ground-truth scene (oracle-clip / oracle-dino rules applied to the meshes, exact "
+                "geometry, no NeRF): these are not CLIP results.")
+    elif uses_clip:
+        note = "NeRF trained on OpenCLIP + DINO features: CLIP results."
+    else:
+        note = (f"NeRF trained ({c.profile}) on synthetic oracle features ({', '.join(sources)}), not CLIP: these "
+                f"are not CLIP results.")
+    cap = dataclasses.asdict(c.capture)
+    cap["note"] = (f"{c.capture.width}x{c.capture.height}, {c.capture.num_frames} views, seed {c.capture.seed}"
+                   + ("; with --field oracle only its ground truth and camera poses are used (the scene cloud is "
+                      "rendered from the meshes at those poses)" if c.field == "oracle" else "; the NeRF's training data"))
+    extractors = {s: results[s]["feature_extractors"] for s in results}
+    header = {
+        "suite": plan.suite.name, "suite_file": str(plan.suite.source), "field": c.field,
+        "profile": c.profile if c.field == "nerf" else None, "feature_source": sources, "uses_clip": uses_clip,
+        "feature_note": note, "feature_extractors": extractors, "variants": plan.variants,
+        "skipped_variants": plan.skipped_variants, "single_scale_m": c.single_scale, "capture": cap,
+        "feasibility_points": c.feasibility_points, "package_versions": versions(), "code": plan.code, "platform": f"{platform.platform()}, {os.cpu_count()} CPUs",
+        "date": started, "config": dataclasses.asdict(c), "scenes": list(plan.suite.scenes),
+        "resumed_scenes": resumed, "num_queries": len(plan.suite.runnable()),
+        "num_skipped_queries": len(plan.suite.skipped()),
+        "judging": "grasp contents from the scene's meshes (lerftogo_eval.judging): correct object = most surface between "
+                   f"the pads on the expected object; correct part = and >= {c.judging.part_share:.0%} of it on the "
+                   "expected part; lifted = executed in MuJoCo, held after the 10 cm lift, expected object and part",
+        "funnel": "first stage at which the expected part was lost (lerftogo_eval.funnel): " + ", ".join(FUNNEL_STAGES),
+    }
+    scenes = {s: {k: results[s].get(k) for k in ("timings", "feature_source", "figure", "model_config", "reused_model",
+                                                 "reused_capture", "reused_cloud", "num_cloud_points")} for s in results}
+    for s in scenes:
+        scenes[s]["resumed"] = s in resumed
+    return {"header": header, "summary": summarize(records, plan.variants, plan.skipped_variants), "scenes": scenes,
+            "queries": records, "skipped_queries": [q.to_dict() for q in plan.suite.skipped()]}
+
+
+def write_report(plan: RunPlan, report: Dict[str, Any]) -> None:
+    from lerftogo_eval.assets import write_json
+
+    write_json(plan.config.output / "report.json", report)
+    write_atomic(plan.config.output / "report.md", markdown(report).encode())

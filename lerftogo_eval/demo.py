@@ -22,9 +22,10 @@ from typing import Any, Dict, Literal, Optional, Tuple
 import tyro
 from rich.console import Console
 
-from benchmarks.lerftogo_bench import (MAIN_VARIANT, BenchConfig, BenchError, CaptureSettings, make_plan,
-                                       quiet_dependency_warnings, run_bench)
-from benchmarks.suite import BenchQuery, BenchSuite, canonical_part
+from lerftogo_eval.plan import (MAIN_VARIANT, BenchConfig, BenchError, CaptureSettings, make_plan,
+                                quiet_dependency_warnings)
+from lerftogo_eval.runner import run_bench
+from lerftogo_eval.suite import BenchQuery, BenchSuite, canonical_part
 from grasping.scene import parse_query
 from robot.sim.scene import Scene, SceneError, load_scene
 
