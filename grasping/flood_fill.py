@@ -9,7 +9,8 @@ top-down image (:meth:`grasping.foreground.ForegroundProjection.project`).
 Because every candidate is compared with the **seed's** feature (not with the neighbour that reached
 it), the frontier-wise fill has a closed form: the result is the connected component containing the
 seed of the graph whose nodes are the *eligible* points (feature distance to the seed below the
-threshold) and whose edges join eligible points at most ``radius`` apart. Two exact implementations:
+threshold, and -- when the caller knows what else is in the scene -- nearer to the seed's feature than to any of
+those ``competitors``) and whose edges join eligible points at most ``radius`` apart. Two exact implementations:
 
 * ``"graph"`` (default): all radius pairs among the eligible points at once (``cKDTree.query_pairs``,
   C code, ndarray output) and ``scipy.sparse.csgraph.connected_components``. Its cost grows with the
@@ -124,27 +125,35 @@ class FloodFill:
         near = self.tree.query_ball_point(self.points[seed], r)
         return np.median(self.features[near], axis=0) if len(near) else self.features[seed]
 
-    def eligible(self, seed: int, reference: Optional[np.ndarray] = None) -> np.ndarray:
+    def eligible(self, seed: int, reference: Optional[np.ndarray] = None,
+                 competitors: Optional[np.ndarray] = None) -> np.ndarray:
         """Indices whose feature distance to the reference (default :meth:`reference_feature`) is below the
-        threshold (and within max_distance)."""
+        threshold (and within max_distance), and, given ``competitors`` (K, projected features of what else is in
+        the scene: the table, other objects), nearer to the reference than to every competitor."""
         ref = self.reference_feature(seed) if reference is None else np.asarray(reference, dtype=np.float32).reshape(-1)
         d = self.features - ref
         dist2 = np.einsum("nk,nk->n", d, d) if d.shape[1] > 1 else d[:, 0] ** 2
         ok = dist2 < self.threshold**2
+        if competitors is not None and len(competitors):
+            comp = np.asarray(competitors, dtype=np.float32).reshape(len(competitors), -1)
+            d_comp = ((self.features[:, None, :] - comp[None]) ** 2).sum(axis=2).min(axis=1)
+            ok &= dist2 < d_comp
         if self.config.max_distance is not None:
             r = self.points - self.points[seed]
             ok &= np.einsum("nk,nk->n", r, r) <= self.config.max_distance**2
         ok[seed] = True
         return np.flatnonzero(ok)
 
-    def fill(self, seed: Seed, reference: Optional[np.ndarray] = None) -> Int[np.ndarray, "M"]:
+    def fill(self, seed: Seed, reference: Optional[np.ndarray] = None,
+             competitors: Optional[np.ndarray] = None) -> Int[np.ndarray, "M"]:
         """Sorted indices of the points reached from ``seed`` (an index or a 3D position).
 
-        ``reference`` is the *projected* feature to compare with (default: the median around the seed). The
-        fill starts from every eligible point within ``seed_feature_radius`` of the seed, not from the
-        single nearest point: on a noisy cloud that one may be an isolated rim point."""
+        ``reference`` is the *projected* feature to compare with (default: the median around the seed);
+        ``competitors`` are features a point must be farther from (see :meth:`eligible`). The fill starts from
+        every eligible point within ``seed_feature_radius`` of the seed, not from the single nearest point: on a
+        noisy cloud that one may be an isolated rim point."""
         s = self.seed_index(seed)
-        cand = self.eligible(s, reference)
+        cand = self.eligible(s, reference, competitors)
         starts = {s}
         if self.config.seed_feature_radius > 0:
             starts.update(self.tree.query_ball_point(self.points[s], self.config.seed_feature_radius))

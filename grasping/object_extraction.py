@@ -8,7 +8,10 @@
    about the vertical axis through the seed (colour, depth and DINO per point).
 4. Flood-fill from the seed over that cloud, adding neighbours within ``flood_fill.radius`` whose
    DINO, projected on the top-down view's first ``fill_components`` principal components, is close to
-   the seed's.
+   the seed's -- and closer to it than to what else the top-down view shows: the table (its background) and
+   the other foreground regions that look clearly different from the seed's. A fixed distance either cuts an
+   object's parts off (a flower's stem, a glass's stem and base: DINO tells parts apart too) or lets the fill
+   leak into a neighbour; "more like this object than like anything else here" does neither.
 
 All distances are metres in the world frame. When the phrase is not relevant anywhere (best activation
 below ``min_relevancy``) extraction fails with :class:`ObjectNotFoundError`. Several instances (separate
@@ -69,7 +72,7 @@ class ObjectExtractionConfig:
     orbit_half_span_deg: float = 90.0
     orbit_center_azimuth_deg: float = 180.0
     """Azimuth (about world z, from +x) the orbit is centred on: 180 = the robot's side of the table (-x)."""
-    orbit_elevation_deg: float = 50.0
+    orbit_elevation_deg: float = 30.0
     orbit_radius: float = 0.32
     orbit_size: Tuple[int, int] = (128, 96)
     orbit_fov_deg: float = 55.0
@@ -78,7 +81,10 @@ class ObjectExtractionConfig:
     voxel_size: float = 0.002
     scales: Optional[Tuple[float, ...]] = None
     """Scales (m) the object query searches (None: the scene's own grid)."""
-    flood_fill: FloodFillConfig = field(default_factory=FloodFillConfig)
+    flood_fill: FloodFillConfig = field(default_factory=lambda: FloodFillConfig(threshold=2.0))
+    """The fill; its threshold caps the feature distance (relative to the cloud's spread), the competitors decide."""
+    min_competitor_pixels: int = 20
+    """Foreground regions of the top-down view smaller than this are noise, not objects to tell apart."""
 
 
 @dataclass
@@ -146,6 +152,28 @@ def _instance_seeds(relevancy: np.ndarray, fg: np.ndarray, config: ObjectExtract
     best = seeds[0][1]
     keep = [s for s in seeds if s[1] >= best - config.instance_margin] if config.all_instances else seeds[:1]
     return keep[: config.max_instances]
+
+
+def _competitors(view: SceneView, fg: np.ndarray, pix: int, project, reference: np.ndarray, cap: float,
+                 config: ObjectExtractionConfig) -> np.ndarray:
+    """Projected features the object must look less like than its seed: the median of the top-down view's
+    background, and of each other foreground region farther than ``cap`` from ``reference`` (a region that close
+    may be a part of the same object that the view shows apart, a handle beyond a gap)."""
+    valid = view.valid
+    out = []
+    bg = valid & ~fg
+    if bg.any():
+        out.append(np.median(project(view.dino[bg]), axis=0))
+    regions, n = ndimage.label(fg)
+    own = regions.ravel()[pix]
+    for r in range(1, n + 1):
+        sel = regions == r
+        if r == own or sel.sum() < config.min_competitor_pixels:
+            continue
+        med = np.median(project(view.dino[sel]), axis=0)
+        if np.linalg.norm(med - reference.reshape(-1)) > cap:
+            out.append(med)
+    return np.stack(out) if out else np.zeros((0, reference.size), np.float32)
 
 
 def _seed_dino(dino: np.ndarray, fg: np.ndarray, pix: int) -> np.ndarray:
@@ -216,11 +244,14 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
         if len(points) == 0:
             raise ObjectNotFoundError(f"the orbit views around the seed {seed.round(3).tolist()} for {phrase!r} saw nothing")
         t_orbit = time.perf_counter() - t1
-        fill = cfg.flood_fill.setup(points, dino, projection=lambda f: projection.project(f, num_components=cfg.fill_components))
+        project = lambda f: projection.project(f, num_components=cfg.fill_components)  # noqa: E731
+        fill = cfg.flood_fill.setup(points, dino, projection=project)
         # The reference is the seed pixel's own DINO in the top-down render (median of its foreground 3x3
         # neighbourhood): the cloud point nearest the seed may be an off-surface rim point of a NeRF, or the
         # table beside a thin, low part.
-        idx = fill.fill(seed, reference=projection.project(_seed_dino(view.dino, fg, pix), num_components=cfg.fill_components))
+        reference = project(_seed_dino(view.dino, fg, pix))
+        competitors = _competitors(view, fg, pix, project, reference, fill.threshold, cfg)
+        idx = fill.fill(seed, reference=reference, competitors=competitors)
         mask = np.zeros(len(points), dtype=bool)
         mask[idx] = True
         t_fill = time.perf_counter() - t1 - t_orbit

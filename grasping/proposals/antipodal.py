@@ -29,7 +29,8 @@ a proposal is clear for the motion planner and the simulated fingers too.
    NeRF's rough table does not block every pinch. The deepest clear depth is kept per orientation.
 5. **Friction and confidence.** A contact's normal is the mean normal of the points at its end of the run
    (``contact_patch``): both must lie within the friction cone (``friction_coef``) about the pads' push, which
-   also rejects single walls and corners. Confidence in [0, 1]: ``alignment`` (the worse contact's cosine; 1 =
+   also rejects single walls and corners. A run thinner than ``thin_width`` (a wire, a stick) has no usable
+   normals; it counts as antipodal when the closing axis crosses the part's major axis within the cone. Confidence in [0, 1]: ``alignment`` (the worse contact's cosine; 1 =
    the pads press straight on) and ``contact`` (share of the pad's length the run covers), weighted by
    ``confidence_weights``. At most ``max_per_seed`` grasps per seed are kept
    (best first), then near-duplicates merge (:mod:`grasping.proposals.nms`).
@@ -77,7 +78,7 @@ class AntipodalConfig:
     """Approaches about each closing axis (evenly over 360 deg)."""
     max_approach_up: float = 0.2
     """Approaches whose direction points up by more than this (``x . up``) are not tried."""
-    min_reach_alignment: float = -0.35
+    min_reach_alignment: float = -0.6
     """Lowest ``x . u`` tried, ``u`` the unit vector from the arm's shoulder to the seed: an approach pointing
     back at the arm cannot be executed."""
     depths: Tuple[float, ...] = (0.003, 0.01, 0.02, 0.03, 0.04)
@@ -88,7 +89,11 @@ class AntipodalConfig:
     """Empty stretches longer than this end the run of material the fingers close on."""
     width_margin: float = 0.006
     """The row's width is the contact distance plus this."""
-    min_contact_width: float = 0.002
+    thin_width: float = 0.01
+    """Runs thinner than this (a wire, a stick, a stem, a blade) carry no usable contact normals -- a few cloud
+    points across, their neighbourhood normals tilted by the part's own curvature; they count as antipodal when the
+    closing axis crosses the part's local major axis within the friction cone, which is what holds a thin cylinder or
+    strip between two pads."""
     contact_patch: float = 0.003
     """Points this close to a contact's end of the run are its patch (for the alignment)."""
     friction_coef: float = 0.7
@@ -182,8 +187,12 @@ class AntipodalProposer:
         """Approach (O, 3) and closing (O, 3) axes to try at one seed, most downward approaches first."""
         cfg = self.config
         e1 = _unit(major)
-        helper = np.array([1.0, 0, 0]) if abs(e1[0]) < 0.9 else np.array([0, 1.0, 0])
-        e2 = _unit(np.cross(e1, helper))
+        # the first closing axis across the part is horizontal (parallel to the table): a part lying on the table is
+        # pinched across with both fingertips at the same height
+        e2 = np.cross(e1, up)
+        if np.linalg.norm(e2) < 1e-6:
+            e2 = np.cross(e1, np.array([1.0, 0, 0]) if abs(e1[0]) < 0.9 else np.array([0, 1.0, 0]))
+        e2 = _unit(e2)
         e3 = np.cross(e1, e2)
         th = np.pi * np.arange(cfg.closing_angles) / max(cfg.closing_angles, 1)
         ys = np.concatenate([np.cos(th)[:, None] * e2 + np.sin(th)[:, None] * e3, e1[None]])
@@ -256,7 +265,7 @@ class AntipodalProposer:
                 continue
             near = np.asarray(scene.fine_tree.query_ball_point(p0, r=scene.near_radius), np.int64)
             far = np.asarray(scene.coarse_tree.query_ball_point(p0, r=scene.far_radius), np.int64)
-            out = self._at_seed(p0, xs, ys, scene, scene.object_rows[np.asarray(rp, np.int64)], near, far, up, h)
+            out = self._at_seed(p0, xs, ys, _unit(major), scene, scene.object_rows[np.asarray(rp, np.int64)], near, far, up, h)
             if out is None:
                 continue
             R, t, width, depth, align, contact = out
@@ -273,7 +282,7 @@ class AntipodalProposer:
         kept = nms_indices(grasps, cfg.nms)
         return AntipodalProposals(grasps[kept], seed_of[kept], align[kept], contact[kept])
 
-    def _at_seed(self, p0, xs, ys, scene: "_Obstacles", run_pts: np.ndarray, near: np.ndarray, far: np.ndarray, up, h):
+    def _at_seed(self, p0, xs, ys, major, scene: "_Obstacles", run_pts: np.ndarray, near: np.ndarray, far: np.ndarray, up, h):
         """Every orientation's deepest clear grasp at one seed: (R, t, width, depth, alignment, contact), or None.
 
         Cheapest tests first: the cross-section (object points near the seed), the contact normals, the table
@@ -308,7 +317,7 @@ class AntipodalProposer:
         b_lo = np.where(has, (lo_bin - nbins) * bs, 0.0)
         b_hi = np.where(has, (hi_bin - nbins + 1) * bs, 0.0)
         w_c = b_hi - b_lo
-        ok = has & (w_c >= cfg.min_contact_width) & (w_c + cfg.width_margin <= g.max_opening)
+        ok = has & (w_c + cfg.width_margin <= g.max_opening)
         if not ok.any():
             return None
         # the run's own points, keyed by (depth, orientation)
@@ -317,6 +326,8 @@ class AntipodalProposer:
         key = d_i[inrun] * O + o_r[inrun]
         rr = r_i[inrun]
         align = self._alignment(key, b_s[rr], scene.normals, run_pts[n_i[rr]], ys[o_i[rr]], b_lo.ravel(), b_hi.ravel(), D * O)
+        across = np.sqrt(np.clip(1.0 - (ys @ major) ** 2, 0.0, 1.0))  # (O,): 1 = closing at right angles to the part
+        align = np.where((w_c < cfg.thin_width).ravel(), np.broadcast_to(across[None], (D, O)).ravel(), align)
         ok &= align.reshape(D, O) >= math.cos(math.atan(cfg.friction_coef))
         width = w_c + cfg.width_margin
         shift = 0.5 * (b_lo + b_hi)

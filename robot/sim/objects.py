@@ -311,11 +311,44 @@ def known_kinds() -> list[str]:
     return sorted(KINDS)
 
 
-def build_object(kind: str, scale: float = 1.0) -> ObjectModel:
-    """The object of ``kind`` in its object frame, uniformly scaled by ``scale``."""
+REST_POSES = ("standing", "lying")
+"""How an object rests: ``standing`` is the pose its kind is built in (upright, or lying for kinds that only lie:
+knives, tools); ``lying`` is on its side, for the upright kinds that also rest that way."""
+
+_LYING: dict[str, tuple[set[str], set[str]] | None] = {
+    "wine_bottle": None,
+    "spray_bottle": None,
+    "martini_glass": ({"bowl"}, {"base"}),
+}
+"""Upright kinds that also lie on their side, and the two parts that then touch the table (None: the widest
+part alone, e.g. a bottle's body). Only kinds that lie still: the wipes canister's lid is wider than its body, so
+on its side it slowly rolls in a circle (4.8 mm in 2 s in MuJoCo) and is left standing."""
+
+
+def rest_poses(kind: str) -> tuple[str, ...]:
+    """The rest poses a kind has."""
+    return REST_POSES if kind in _LYING else REST_POSES[:1]
+
+
+def _lay_down(kind: str, model: ObjectModel) -> ObjectModel:
+    """On its side: the upright axis turned to -x (what faced +x now faces up, so a spray head or a handle does not
+    prop the object up), then rested on its two touching parts and on z = 0."""
+    parts = [p.transformed(pose_from(rotation=rot_y(-math.pi / 2))) for p in model.parts]
+    touch = _LYING[kind]
+    if touch is not None:
+        parts = _tilt_until_both_touch(parts, *touch)
+    return _assemble(kind, parts)
+
+
+def build_object(kind: str, scale: float = 1.0, rest: str = "standing") -> ObjectModel:
+    """The object of ``kind`` in its object frame, uniformly scaled by ``scale``, resting ``rest``."""
     if kind not in KINDS:
         raise ValueError(f"unknown object kind {kind!r}; known kinds: {', '.join(known_kinds())}")
+    if rest not in rest_poses(kind):
+        raise ValueError(f"a {kind} cannot rest {rest!r}; it rests {' or '.join(rest_poses(kind))}")
     model = KINDS[kind]()
+    if rest == "lying":
+        model = _lay_down(kind, model)
     return model if scale == 1.0 else model.scaled(scale)
 
 

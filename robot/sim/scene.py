@@ -9,7 +9,8 @@ A scene file is JSON::
 
 World frame: metres, z up, origin at the centre of the table top (the top surface is z = 0), robot
 base towards negative x. ``position`` is the object's footprint centre on the table, ``yaw_deg`` a
-rotation about z, ``scale`` a uniform scale of the kind's real-world size. Colours are ``#rrggbb``
+rotation about z, ``scale`` a uniform scale of the kind's real-world size, ``rest`` (optional) ``standing`` or
+``lying`` on its side for the upright kinds that have both (bottles, a martini glass). Colours are ``#rrggbb``
 or ``[r, g, b]`` in [0, 1]. Each problem in a file raises one :class:`SceneError` naming the file,
 the object and the field.
 """
@@ -26,7 +27,7 @@ from typing import Any, Dict, List, Sequence, Tuple, Union
 
 import numpy as np
 
-from robot.sim.objects import ObjectModel, build_object, known_kinds
+from robot.sim.objects import ObjectModel, build_object, known_kinds, rest_poses
 from robot.sim.primitives import pose_from, rot_z
 
 RGB = Tuple[float, float, float]
@@ -93,6 +94,8 @@ class SceneObject:
     position: Tuple[float, float]
     yaw_deg: float = 0.0
     scale: float = 1.0
+    rest: str = "standing"
+    """``standing`` (the kind's built pose) or ``lying`` on its side, where the kind has it (:func:`rest_poses`)."""
 
     @property
     def pose(self) -> np.ndarray:
@@ -101,13 +104,16 @@ class SceneObject:
 
     def model(self) -> ObjectModel:
         """The object's parts placed in the world frame."""
-        return build_object(self.kind, self.scale).transformed(self.pose)
+        return build_object(self.kind, self.scale, self.rest).transformed(self.pose)
 
     def to_dict(self) -> Dict[str, Any]:
-        return {
+        out = {
             "id": self.id, "kind": self.kind, "query": self.query, "color": list(self.color),
             "position": list(self.position), "yaw_deg": self.yaw_deg, "scale": self.scale,
         }
+        if self.rest != "standing":
+            out["rest"] = self.rest
+        return out
 
 
 @dataclass(frozen=True)
@@ -167,6 +173,9 @@ class Scene:
             query = _require(od, "query", where)
             if not isinstance(query, str) or not query.strip():
                 raise SceneError(f"{where}: 'query' must be a non-empty string")
+            rest = od.get("rest", "standing")
+            if rest not in rest_poses(kind):
+                raise SceneError(f"{where}: a {kind} cannot rest {rest!r}; it rests {' or '.join(rest_poses(kind))}")
             objects.append(
                 SceneObject(
                     id=oid, kind=kind, query=query.strip(),
@@ -174,6 +183,7 @@ class Scene:
                     position=_pair(_require(od, "position", where), f"{where}: position"),
                     yaw_deg=_number(od.get("yaw_deg", 0.0), f"{where}: yaw_deg"),
                     scale=_number(od.get("scale", 1.0), f"{where}: scale", positive=True),
+                    rest=rest,
                 )
             )
         ids = [o.id for o in objects]
