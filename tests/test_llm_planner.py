@@ -35,7 +35,8 @@ from grasping.llm_planner import (
 )
 from grasping.llm_task_cli import TaskCliArgs, main, split_objects
 
-PAPER = Path("/work/shared/paper/000_ebdcd62ad832b7b6.txt")
+# The paper sits in the team's shared folder beside the repository (../shared/paper/), wherever it is checked out.
+PAPER = Path(__file__).resolve().parents[1].parent / "shared" / "paper" / "000_ebdcd62ad832b7b6.txt"
 OBJECTS = ["wine", "saucepan", "corkscrew"]
 TASK = "uncork the wine"
 
@@ -150,8 +151,8 @@ def test_prompt_substitutes_object_list_and_task():
     assert "Object list: ['pot']" in build_prompt("move the {OBJECT_LIST}", [" pot "])
 
 
-@pytest.mark.skipif(not PAPER.exists(), reason="paper source not available")
 def test_prompt_template_is_the_papers_verbatim_block():
+    assert PAPER.is_file(), f"the paper's source is expected at {PAPER} (shared/ beside the repository)"
     src = PAPER.read_text()
     start = src.index(r"\subsection{LLM Interface}")
     block = src[src.index(r"\begin{verbatim}", start) + len(r"\begin{verbatim}"):src.index(r"\end{verbatim}", start)]

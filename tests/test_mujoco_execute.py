@@ -176,17 +176,14 @@ def test_cli_without_planner_uses_the_table_check(tmp_path, mugs, monkeypatch, c
 
 
 def test_cli_with_the_motion_planner(tmp_path, mugs):
-    pytest.importorskip("robot.motion_planning")
+    """The planner skips the grasp through the table and accepts the handle grasp, which lifts the mug."""
     grasps = _write_grasps(tmp_path, [table_grasp(), mug_handle_grasp(mugs)])
     out = tmp_path / "outcome.json"
-    status = main(SimExecuteConfig(scene="mugs", grasps=grasps, output=out))
+    assert main(SimExecuteConfig(scene="mugs", grasps=grasps, output=out)) == 0
     record = json.loads(out.read_text())
     assert "motion planner" in record["feasibility"]
-    assert record["skipped"] and record["skipped"][0]["index"] == 0 and "table" in record["skipped"][0]["reason"]
-    if status == 0:  # the planner accepted the handle grasp
-        assert record["executed_index"] == 1 and record["lifted"] and record["part"] == "handle"
-    else:
-        assert record["executed_index"] is None and len(record["skipped"]) == 2
+    assert [s["index"] for s in record["skipped"]] == [0] and "table" in record["skipped"][0]["reason"]
+    assert record["executed_index"] == 1 and record["lifted"] and record["part"] == "handle"
 
 
 def test_cli_rejects_bad_grasp_files(tmp_path):

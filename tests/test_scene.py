@@ -27,14 +27,19 @@ def _valid() -> dict:
                         {"id": "b", "kind": "mug", "query": "red mug", "color": [0.8, 0.1, 0.1], "position": [-0.1, 0.0], "yaw_deg": 90, "scale": 1.0}]}
 
 
-def _load(tmp_path: Path, data) -> None:
+def _load(tmp_path: Path, data):
     path = tmp_path / "scene.json"
     path.write_text(json.dumps(data) if not isinstance(data, str) else data)
-    load_scene(path)
+    return load_scene(path)
 
 
 def test_valid_scene_loads(tmp_path: Path):
-    _load(tmp_path, _valid())
+    scene = _load(tmp_path, _valid())
+    assert scene.name == "t"
+    assert [(o.id, o.kind, o.query) for o in scene.objects] == [("a", "mug", "blue mug"), ("b", "mug", "red mug")]
+    a, b = scene.objects
+    assert tuple(a.position) == (0.1, 0.0) and b.yaw_deg == 90
+    assert set(scene.models) == {"a", "b"}
 
 
 @pytest.mark.parametrize(
@@ -66,3 +71,19 @@ def test_nan_literal_and_bad_json(tmp_path: Path):
         _load(tmp_path, "{")
     with pytest.raises(SceneError, match="no scene"):
         load_scene("definitely-not-a-scene")
+
+
+@pytest.mark.parametrize("written", ["wire cutters", "Wire-Cutters", " WIRE_cutters ", "wire  -  cutters"])
+def test_kinds_are_normalised_as_people_write_them(tmp_path: Path, written: str):
+    data = _valid()
+    data["objects"][0].update(kind=written, position=[0.2, 0.0])
+    scene = _load(tmp_path, data)
+    assert scene.objects[0].kind == "wire_cutters"
+    assert scene.to_dict()["objects"][0]["kind"] == "wire_cutters"  # written back canonical (ground truth, manifests)
+
+
+def test_unknown_kind_is_reported_as_written(tmp_path: Path):
+    data = _valid()
+    data["objects"][0].update(kind="Wire Strippers")
+    with pytest.raises(SceneError, match="unknown kind 'Wire Strippers'"):
+        _load(tmp_path, data)

@@ -9,7 +9,8 @@ A scene file is JSON::
 
 World frame: metres, z up, origin at the centre of the table top (the top surface is z = 0), robot
 base towards negative x. ``position`` is the object's footprint centre on the table, ``yaw_deg`` a
-rotation about z, ``scale`` a uniform scale of the kind's real-world size. Colours are ``#rrggbb``
+rotation about z, ``scale`` a uniform scale of the kind's real-world size. Kinds are matched as people
+write them (``"wire cutters"``, ``"Wire-Cutters"`` -> ``wire_cutters``). Colours are ``#rrggbb``
 or ``[r, g, b]`` in [0, 1]. Each problem in a file raises one :class:`SceneError` naming the file,
 the object and the field.
 """
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from importlib import resources
@@ -67,6 +69,12 @@ def _pair(value: Any, where: str, positive: bool = False) -> Tuple[float, float]
     if not isinstance(value, (list, tuple)) or len(value) != 2:
         raise SceneError(f"{where} must be a list of two numbers, got {value!r}")
     return (_number(value[0], where, positive), _number(value[1], where, positive))
+
+
+def normalize_kind(text: str) -> str:
+    """An object kind as people write it -> its registered name: ``"Wire-Cutters"``, ``"wire cutters"`` ->
+    ``"wire_cutters"`` (case, spaces, hyphens and underscores do not tell kinds apart)."""
+    return re.sub(r"[\s_-]+", "_", text.strip().lower()).strip("_")
 
 
 def _require(d: Dict[str, Any], key: str, where: str) -> Any:
@@ -161,9 +169,10 @@ class Scene:
             if not isinstance(oid, str) or not oid:
                 raise SceneError(f"{where}: 'id' must be a non-empty string")
             where = f"{source}: object {oid!r}"
-            kind = _require(od, "kind", where)
+            written = _require(od, "kind", where)
+            kind = normalize_kind(written) if isinstance(written, str) else written
             if kind not in kinds:
-                raise SceneError(f"{where}: unknown kind {kind!r}; known kinds: {', '.join(sorted(kinds))}")
+                raise SceneError(f"{where}: unknown kind {written!r}; known kinds: {', '.join(sorted(kinds))}")
             query = _require(od, "query", where)
             if not isinstance(query, str) or not query.strip():
                 raise SceneError(f"{where}: 'query' must be a non-empty string")
