@@ -21,6 +21,7 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
+from robot.kinematics import load_grasp_rows
 from robot.motion_planning import GraspPlan, MotionPlannerConfig
 from robot.ur_driver import LimitViolation, MotionFailed, RobotStoppedError, URDriverConfig
 
@@ -63,14 +64,9 @@ def load_points(path: Path) -> np.ndarray:
 
 
 def load_grasps(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise ValueError(f"grasp file {path} does not exist")
-    grasps = np.load(path)
-    if grasps.ndim != 2 or grasps.shape[1] != 17 or len(grasps) == 0:
-        raise ValueError(f"{path}: expected grasps of shape (N, 17), got {grasps.shape}")
-    if not np.all(np.isfinite(grasps)):
-        raise ValueError(f"{path}: grasps contain NaN or infinite values")
-    return grasps.astype(float)
+    """Validated by the same checks as every executor's (:func:`robot.kinematics.load_grasp_rows`): a
+    non-orthonormal rotation is refused here before any planning, dry run or not."""
+    return load_grasp_rows(path)
 
 
 def plans_table(plans: List[GraspPlan]) -> Table:

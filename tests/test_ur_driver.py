@@ -330,3 +330,29 @@ def test_execute_cli_dry_run(tmp_path, capsys):
     np.save(tmp_path / "wrong.npy", np.zeros((3, 16)))
     assert main(ExecuteCLIConfig(grasps=tmp_path / "wrong.npy", dry_run=True)) == 2
     assert main(ExecuteCLIConfig(grasps=tmp_path / "g.npy")) == 2  # no robot IP and no dry run
+
+
+@pytest.mark.parametrize("mangle, message", [
+    (lambda r: r.__setitem__(slice(4, 13), (np.eye(3) * [1.0, 1.0, 1.3]).ravel()), "not a rotation matrix"),
+    (lambda r: r.__setitem__(slice(4, 13), np.diag([1.0, -1.0, 1.0]).ravel()), "not a rotation matrix"),  # a mirror
+    (lambda r: r.__setitem__(1, -0.01), "must not be negative"),
+    (lambda r: r.__setitem__(14, np.nan), "NaN"),
+])
+def test_every_executor_refuses_the_same_bad_grasp(tmp_path, capsys, mangle, message):
+    """One validator (robot.kinematics.GraspRow): lerftogo-execute --dry-run refuses what lerftogo-sim-execute
+    refuses, with the same sentence naming the file and the row, exit 2, and nothing sent or written."""
+    from robot.execute_cli import ExecuteCLIConfig, main as execute_main
+    from robot.sim.execute_cli import SimExecuteConfig, main as sim_main
+
+    good = make_grasp_row([0.0, 0, 0.03], [0, 0, -1], [0, 1, 0])
+    bad = good.copy()
+    mangle(bad)
+    path = tmp_path / "g.npy"
+    np.save(path, np.stack([good, bad]))
+    assert execute_main(ExecuteCLIConfig(grasps=path, dry_run=True)) == 2
+    dry = capsys.readouterr().out
+    assert sim_main(SimExecuteConfig(scene="mugs", grasps=path, output=tmp_path / "out.json")) == 2
+    sim = capsys.readouterr().out
+    for out in (" ".join(dry.split()), " ".join(sim.split())):
+        assert f"{path}: grasp 1:" in out and message in out
+    assert "would send" not in dry and not (tmp_path / "out.json").exists()

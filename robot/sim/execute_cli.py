@@ -25,7 +25,8 @@ import numpy as np
 import tyro
 from rich.console import Console
 
-from robot.sim.mujoco_execute import GRASP_ROW_LENGTH, GraspExecutionConfig, GraspPose, execute_grasp, pre_check
+from robot.kinematics import load_grasp_rows
+from robot.sim.mujoco_execute import GraspExecutionConfig, GraspPose, execute_grasp, pre_check
 from robot.sim.mujoco_scene import build_world, settle
 from robot.sim.scene import Scene, SceneError, load_scene
 
@@ -56,24 +57,8 @@ class Feasibility:
 
 
 def load_grasps(path: Path) -> np.ndarray:
-    """The grasp array, validated row by row (one sentence on the first problem)."""
-    if not path.is_file():
-        raise ValueError(f"grasp file {path} does not exist")
-    try:
-        grasps = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as err:
-        raise ValueError(f"{path} is not a readable .npy array ({err})") from None
-    grasps = np.asarray(grasps, dtype=np.float64)
-    if grasps.ndim == 1 and grasps.size == GRASP_ROW_LENGTH:
-        grasps = grasps[None]
-    if grasps.ndim != 2 or grasps.shape[1] != GRASP_ROW_LENGTH or len(grasps) == 0:
-        raise ValueError(f"{path} must hold an (N, {GRASP_ROW_LENGTH}) grasp array, got shape {grasps.shape}")
-    for i, row in enumerate(grasps):
-        try:
-            GraspPose.from_row(row)
-        except ValueError as err:
-            raise ValueError(f"{path}: grasp {i}: {err}") from None
-    return grasps
+    """The grasp array, validated row by row (one sentence naming the file on the first problem)."""
+    return load_grasp_rows(path)
 
 
 def scene_points(scene: Scene, per_object: int = SCENE_POINTS_PER_OBJECT, seed: int = 0) -> np.ndarray:

@@ -32,10 +32,10 @@ from typing import Any, Dict, List, Optional, Tuple
 import mujoco
 import numpy as np
 
+from robot.kinematics import GRASP_ROW_LENGTH, GraspRow
 from robot.sim.mujoco_scene import GripperConfig, MujocoSceneConfig, SimWorld, build_world, settle
 from robot.sim.scene import Scene
 
-GRASP_ROW_LENGTH = 17
 SIDES = ("left", "right")
 
 
@@ -78,16 +78,10 @@ class GraspPose:
 
     @staticmethod
     def from_row(row: np.ndarray) -> "GraspPose":
-        row = np.asarray(row, dtype=np.float64).ravel()
-        if row.shape != (GRASP_ROW_LENGTH,):
-            raise ValueError(f"a grasp row has {GRASP_ROW_LENGTH} values, got {row.size}")
-        if not np.all(np.isfinite(row)):
-            raise ValueError("the grasp row has non-finite values")
-        rot = row[4:13].reshape(3, 3)
-        if abs(np.linalg.det(rot) - 1.0) > 1e-3 or np.abs(rot.T @ rot - np.eye(3)).max() > 1e-3:
-            raise ValueError("the grasp rotation (row[4:13]) is not a rotation matrix")
-        u, _, vt = np.linalg.svd(rot)  # remove float round-off before handing it to MuJoCo
-        return GraspPose(u @ vt, row[13:16].copy(), float(row[1]), float(row[3]))
+        """Validated by :meth:`robot.kinematics.GraspRow.from_array`, the validator every executor shares
+        (it also removes float round-off from the rotation before it reaches MuJoCo)."""
+        g = GraspRow.from_array(row)
+        return GraspPose(g.rotation, g.center, g.width, g.depth)
 
     @property
     def approach(self) -> np.ndarray:
