@@ -85,6 +85,7 @@ def main(config: ExecuteCLIConfig) -> int:
     driver_cfg.robot_ip = config.robot_ip or driver_cfg.robot_ip
     driver_cfg.dry_run = config.dry_run or driver_cfg.dry_run
     driver_cfg.robot = config.planner.robot  # one robot description for planning and driving
+    driver_cfg.limits.workspace = config.planner.workspace  # and one workspace box: what is planned is executable
     if config.q_start is not None:
         driver_cfg.dry_run_q = tuple(config.q_start)
     try:

@@ -33,6 +33,7 @@ from jaxtyping import Float
 from scipy.spatial import cKDTree
 
 from robot.kinematics import UR5_A, UR5_D, GraspRow, RobotSetup, rigid_inverse
+from robot.workspace import Workspace
 
 
 TABLE_SKIP, TABLE_BOTH, TABLE_FAR_END = 0, 1, 2
@@ -205,6 +206,9 @@ class MotionPlannerConfig:
     """The TCP may stray this far from the straight approach line during the joint-space interpolation."""
     singularity_margin: float = 0.05
     """Reject configurations with |sin q5| below this (wrist singularity: unstable IK, fast wrist spins)."""
+    workspace: Workspace = field(default_factory=Workspace)
+    """The TCP box the driver enforces; transit, approach and lift are checked against it exactly as the
+    driver will check them, so a feasible plan is never refused at execution."""
 
     def setup(self, scene_points: Optional[Float[np.ndarray, "P 3"]] = None) -> "GraspPlanner":
         return self._target(self, scene_points)
@@ -442,6 +446,10 @@ class GraspPlanner:
         dev = float(np.max(np.linalg.norm(p - (a0 + t[:, None] * d), axis=1)))
         if dev > cfg.max_approach_deviation:
             return f"the joint-space approach strays {dev * 100:.1f} cm from the straight approach line"
+        reason = (cfg.workspace.joint_path_violation(robot, [q_start, q_pre], "transit to pre-grasp")
+                  or cfg.workspace.joint_path_violation(robot, [q_pre, q_g, q_post], "approach and lift"))
+        if reason:
+            return reason
         for qs, phase, excl in ((np.stack([q_pre, q_g, q_post]), "the waypoints", excl_approach),
                                 (approach, "the approach", excl_approach), (lift, "the lift", excl_lift)):
             reason = self.check_configurations(qs, grasp, phase, excl)

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from robot.kinematics import RobotSetup
 from robot.motion_planning import GraspPlan
+from robot.workspace import Workspace
 
 CONSOLE = Console(width=120)
 
@@ -191,16 +192,13 @@ class RobotiqURCapGripper:
 class SafetyLimits:
     """Hard limits checked before any command leaves the computer (world frame, metres, radians)."""
 
-    workspace_min: Tuple[float, float, float] = (-0.65, -0.65, -0.01)
-    workspace_max: Tuple[float, float, float] = (0.65, 0.65, 0.75)
-    """Box the TCP must stay in at every checked point of every motion (default: the table and the
-    capture hemisphere, with the base at world (-0.55, 0, 0))."""
+    workspace: Workspace = field(default_factory=Workspace)
+    """Box the TCP must stay in at every checked point of every motion: the same definition (and, in
+    ``lerftogo-execute``, the same object) the motion planner checks its grasps against."""
     max_joint_speed: float = 1.0
     max_joint_acceleration: float = 1.5
     max_linear_speed: float = 0.25
     max_linear_acceleration: float = 1.2
-    path_check_step: float = 0.02
-    """Joint-space moves are checked every this many radians (leading joint) along the way."""
 
 
 @dataclass
@@ -382,13 +380,9 @@ class URDriver:
 
     # -- validation (pure: nothing is sent) ----------------------------------------------------------
     def _check_tcp_points(self, points: np.ndarray, what: str) -> None:
-        lo, hi = np.asarray(self.limits.workspace_min), np.asarray(self.limits.workspace_max)
-        outside = np.flatnonzero(np.any((points < lo - 1e-9) | (points > hi + 1e-9), axis=1))
-        if len(outside):
-            p = points[outside[0]]
-            raise LimitViolation(
-                f"{what}: the TCP would leave the workspace box at ({p[0]:+.3f}, {p[1]:+.3f}, {p[2]:+.3f}) m "
-                f"(box {tuple(lo)} .. {tuple(hi)})")
+        reason = self.limits.workspace.violation(points, what)
+        if reason:
+            raise LimitViolation(reason)
 
     def _check_speeds(self, speed: float, acceleration: float, linear: bool, what: str) -> None:
         vmax = self.limits.max_linear_speed if linear else self.limits.max_joint_speed
@@ -414,11 +408,9 @@ class URDriver:
                 raise LimitViolation(f"{label}: joint target {np.round(q, 3).tolist()} is outside the joint limits")
             self._check_speeds(float(v), float(a), linear=False, what=label)
             chain.append(q)
-        for i in range(len(chain) - 1):
-            q0, q1 = chain[i], chain[i + 1]
-            n = max(1, int(math.ceil(float(np.max(np.abs(q1 - q0))) / self.limits.path_check_step)))
-            qs = q0[None] + np.linspace(0.0, 1.0, n + 1)[:, None] * (q1 - q0)[None]
-            self._check_tcp_points(self.robot.fk_tcp(qs)[:, :3, 3], f"{what} segment {i}")
+        reason = self.limits.workspace.joint_path_violation(self.robot, chain, what)
+        if reason:
+            raise LimitViolation(reason)
 
     def validate_linear(self, targets: Sequence[np.ndarray], speed: float, acceleration: float,
                         q_from: Optional[np.ndarray] = None, what: str = "moveL") -> List[np.ndarray]:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from robot.kinematics import RobotSetup
-from robot.motion_planning import make_grasp_row, plan_grasp
+from robot.motion_planning import MotionPlannerConfig, make_grasp_row, plan_grasp
 from robot.ur_driver import (
     LimitViolation,
     MotionFailed,
@@ -17,6 +17,7 @@ from robot.ur_driver import (
     pose_to_vector,
     vector_to_pose,
 )
+from robot.workspace import Workspace
 
 SETUP = RobotSetup()
 HOME = np.array(SETUP.home_q)
@@ -160,7 +161,7 @@ def test_linear_approach_sends_movel_poses_in_the_base_frame():
 def test_out_of_workspace_target_is_refused_and_nothing_sent():
     driver, control, _, _ = make_driver()
     up = np.array([math.pi, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0])  # arm straight up: TCP ~1 m high
-    assert SETUP.fk_tcp(up)[2, 3] > driver.limits.workspace_max[2]
+    assert SETUP.fk_tcp(up)[2, 3] > driver.limits.workspace.upper[2]
     with driver:
         with pytest.raises(LimitViolation, match="workspace"):
             driver.move_j(up)
@@ -178,8 +179,8 @@ def test_joint_path_leaving_the_box_midway_is_refused():
     a[0], b[0] = math.pi + 1.4 - 2 * math.pi, math.pi - 1.4  # facing +-80 deg off the table, q1 = -1.74 / +1.74
     for q in (a, b):
         p = SETUP.fk_tcp(q)[:3, 3]
-        assert np.all(p >= driver.limits.workspace_min) and np.all(p <= driver.limits.workspace_max), p
-    assert SETUP.fk_tcp((a + b) / 2)[0, 3] < driver.limits.workspace_min[0]  # q1 = 0: arm behind the base
+        assert np.all(p >= driver.limits.workspace.lower) and np.all(p <= driver.limits.workspace.upper), p
+    assert SETUP.fk_tcp((a + b) / 2)[0, 3] < driver.limits.workspace.lower[0]  # q1 = 0: arm behind the base
     receive.q = a
     with driver:
         with pytest.raises(LimitViolation, match="workspace"):
@@ -356,3 +357,29 @@ def test_every_executor_refuses_the_same_bad_grasp(tmp_path, capsys, mangle, mes
     for out in (" ".join(dry.split()), " ".join(sim.split())):
         assert f"{path}: grasp 1:" in out and message in out
     assert "would send" not in dry and not (tmp_path / "out.json").exists()
+
+
+# A grasp whose joint-space transit from home swings the TCP over the workspace box's 0.75 m ceiling
+# (found by sampling; before the planner shared the driver's workspace it was called feasible).
+OVER_THE_TOP = make_grasp_row([0.36, -0.302, 0.162], [0.133, -0.963, 0.234], [0.337, -1.084, -0.746])
+
+
+def test_planner_refuses_what_the_driver_workspace_guard_refuses():
+    plan = plan_grasp(OVER_THE_TOP, HOME)
+    assert not plan.feasible and "workspace box" in plan.reason and "transit to pre-grasp" in plan.reason
+    # the driver's guard, on the branch the planner would otherwise have picked, says the same
+    driver, control, _, _ = make_driver()
+    loose = plan_grasp(OVER_THE_TOP, HOME, config=MotionPlannerConfig(workspace=Workspace(upper=(0.65, 0.65, 5.0))))
+    assert loose.feasible, loose.reason
+    with driver, pytest.raises(LimitViolation, match="workspace box"):
+        driver.execute_grasp_plan(loose)
+    assert control.motions() == []
+
+
+def test_execute_cli_tries_the_next_grasp_after_a_workspace_refusal(tmp_path, capsys):
+    from robot.execute_cli import ExecuteCLIConfig, main
+
+    np.save(tmp_path / "g.npy", np.stack([OVER_THE_TOP, make_grasp_row([0.0, 0, 0.03], [0, 0, -1], [0, 1, 0])]))
+    assert main(ExecuteCLIConfig(grasps=tmp_path / "g.npy", dry_run=True)) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "workspace box" in out and "executing grasp 1" in out and "done (dry run)" in out
