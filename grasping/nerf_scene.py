@@ -1,6 +1,8 @@
 """A :class:`~grasping.scene.GraspScene` over a trained ``lerftogo`` model (loaded from its ``config.yml``).
 
-Loading is nerfstudio's ``eval_setup`` (``test_mode="inference"``: no images, no feature extraction);
+Loading is :func:`lerftogo_method.model_loading.load_trained_model` (nerfstudio's ``eval_setup`` with
+``test_mode="inference"``: no images, no feature extraction; from any directory, refusing non-lerftogo
+configs in one sentence);
 the world <-> nerfstudio transform is the dataparser's (``p_ns = scale * (R p + t)``), so everything the
 grasping stage sees stays in world metres. Depth comes from the rendered median depth along each ray,
 turned into world points with the camera's own ray origins and directions, so any camera model the
@@ -46,15 +48,12 @@ class NerfScene:
     """A trained model behind the :class:`~grasping.scene.GraspScene` interface."""
 
     def __init__(self, config: NerfSceneConfig, config_path: Path) -> None:
-        import lerftogo_method.lerftogo_config  # noqa: F401  (registers our classes with torch.load first)
-        from nerfstudio.utils.eval_utils import eval_setup
+        from lerftogo_method.model_loading import load_trained_model
 
-        if not Path(config_path).is_file():
-            raise FileNotFoundError(f"no trained model config at {config_path}: pass the config.yml that ns-train wrote")
         self.config = config
         self.config_path = Path(config_path)
-        self.trainer_config, self.pipeline, self.checkpoint, self.step = eval_setup(
-            self.config_path, eval_num_rays_per_chunk=config.eval_num_rays_per_chunk, test_mode="inference")
+        self.trainer_config, self.pipeline, self.checkpoint, self.step = load_trained_model(
+            self.config_path, eval_num_rays_per_chunk=config.eval_num_rays_per_chunk)
         self.model = self.pipeline.model
         self.model.eval()
         if getattr(self.model, "language_field", None) is None:

@@ -10,6 +10,10 @@ from a plugin is circular (it discovers plugins) and costs seconds.
   are exact: pass ``--pipeline.model.camera-optimizer.mode SO3xR3`` for a real capture) and the
   ``oracle-depth`` prior, which needs the depth files that ``lerftogo-sim-capture`` writes (use
   ``--pipeline.datamanager.mono-depth.extractor`` to change it).
+
+Both end when training ends (the viewer, bound to 127.0.0.1, closes with it unless
+``--viewer.quit-on-train-completion False``), check the dataset before writing the run folder and
+store absolute paths in ``config.yml`` (:mod:`lerftogo_method.run_config`).
 """
 
 from __future__ import annotations
@@ -18,7 +22,6 @@ from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
-from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
@@ -27,6 +30,7 @@ from lerftogo_method.datamanager import LerfTogoDataManagerConfig
 from lerftogo_method.language_field import LanguageFieldConfig
 from lerftogo_method.lerftogo_model import LerfTogoModelConfig
 from lerftogo_method.mono_depth import MonoDepthConfig
+from lerftogo_method.run_config import LerfTogoTrainerConfig
 from lerftogo_method.schedule import StagedScheduleConfig
 from lerftogo_method.depth_ranking import DepthRankingPixelSamplerConfig
 
@@ -54,9 +58,16 @@ def _optimizers(max_steps: int) -> dict:
     }
 
 
-def lerftogo_paper_config() -> TrainerConfig:
+def _viewer(num_rays_per_chunk: int) -> ViewerConfig:
+    """The training viewer: on this machine only (127.0.0.1; ``--viewer.websocket-host 0.0.0.0`` shares it),
+    closed when training ends so that ``ns-train ... && lerftogo-grasp ...`` runs through
+    (``--viewer.quit-on-train-completion False`` keeps it up; ``ns-viewer --load-config`` reopens a run)."""
+    return ViewerConfig(num_rays_per_chunk=num_rays_per_chunk, websocket_host="127.0.0.1", quit_on_train_completion=True)
+
+
+def lerftogo_paper_config() -> LerfTogoTrainerConfig:
     steps = 2000
-    return TrainerConfig(
+    return LerfTogoTrainerConfig(
         method_name="lerftogo",
         steps_per_eval_batch=500,
         steps_per_save=1000,
@@ -72,14 +83,14 @@ def lerftogo_paper_config() -> TrainerConfig:
             ),
         ),
         optimizers=_optimizers(steps),
-        viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
+        viewer=_viewer(num_rays_per_chunk=1 << 15),
         vis="viewer",
     )
 
 
-def lerftogo_cpu_config() -> TrainerConfig:
+def lerftogo_cpu_config() -> LerfTogoTrainerConfig:
     steps = 600
-    return TrainerConfig(
+    return LerfTogoTrainerConfig(
         method_name="lerftogo-cpu",
         steps_per_eval_batch=200,
         steps_per_eval_image=600,
@@ -118,7 +129,7 @@ def lerftogo_cpu_config() -> TrainerConfig:
             ),
         ),
         optimizers=_optimizers(steps),
-        viewer=ViewerConfig(num_rays_per_chunk=1 << 12),
+        viewer=_viewer(num_rays_per_chunk=1 << 12),
         vis="viewer",
     )
 

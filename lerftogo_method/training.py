@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Literal, Optional
 
 from lerftogo_method.lerftogo_config import lerftogo_cpu_config, lerftogo_paper_config  # before nerfstudio.utils.writer
+from lerftogo_method.run_config import prepare_run
 
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.utils import writer
@@ -93,6 +94,7 @@ def trainer_config(request: TrainingRequest) -> TrainerConfig:
 def train(request: TrainingRequest) -> Path:
     """Train and return the run's ``config.yml`` (the checkpoint is saved beside it)."""
     config = trainer_config(request)
+    prepare_run(config)  # a damaged dataset or unwritable output raises here, before the run folder exists
     config.save_config()
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()

@@ -1,0 +1,75 @@
+"""The ``lerftogo`` trainer config: nerfstudio's ``TrainerConfig``, checked before the run folder is written.
+
+``ns-train`` writes ``config.yml`` first and only then builds the trainer, which is where nerfstudio
+reads the dataset. :meth:`LerfTogoTrainerConfig.save_config` (the first of our code ``ns-train`` runs
+with the final settings) therefore
+
+* validates the dataset (:func:`lerftogo_method.dataset_validation.validate_dataset`) and that the
+  output folder can be written, and on failure prints one sentence and exits 2 (bad input) without
+  creating the run folder;
+* stores the dataset and output paths absolute, so the saved ``config.yml`` loads from any directory.
+
+:func:`prepare_run` does the same for callers that train from Python (they get the exception).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from nerfstudio.engine.trainer import TrainerConfig
+
+from lerftogo_method.dataset_validation import DatasetError, validate_dataset
+
+__all__ = ["LerfTogoTrainerConfig", "OutputFolderError", "prepare_run"]
+
+
+class OutputFolderError(OSError):
+    """The run's output folder cannot be written; the message names it."""
+
+
+def _check_writable(folder: Path) -> None:
+    """Create ``folder`` if needed and write a probe file in it (permission bits lie to root)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise OutputFolderError(f"the output folder {folder} cannot be written ({err.strerror or err}); "
+                                f"pass a writable --output-dir") from None
+
+
+def prepare_run(config: TrainerConfig) -> None:
+    """Validate the dataset and the output folder, then make the config's paths absolute (in place)."""
+    dm = config.pipeline.datamanager
+    data = getattr(dm, "data", None) or config.data
+    if data is None:
+        raise DatasetError("no dataset given: pass --data DIR, a folder with transforms.json (e.g. from lerftogo-sim-capture)")
+    mono = getattr(dm, "mono_depth", None)
+    validate_dataset(Path(data), needs_depth_files=getattr(mono, "extractor", None) in ("dataset", "oracle-depth"))
+    data = Path(data).resolve()
+    if config.data is not None:
+        config.data = data
+    dm.data = data
+    config.output_dir = Path(config.output_dir).resolve()
+    _check_writable(config.output_dir)
+
+
+@dataclass
+class LerfTogoTrainerConfig(TrainerConfig):
+    """``TrainerConfig`` whose ``save_config`` refuses a dataset or output folder that training would fail on."""
+
+    def save_config(self) -> None:
+        try:
+            prepare_run(self)
+        except (DatasetError, OutputFolderError) as err:
+            from rich.console import Console
+            from rich.markup import escape
+
+            Console(stderr=True).print(f"[bold red]error:[/bold red] {escape(str(err))}", highlight=False, soft_wrap=True)
+            sys.exit(2)
+        super().save_config()
