@@ -498,7 +498,7 @@ class SceneRunner:
             if self.llm_failed:
                 rec["error"] = f"LLM not asked: {self.llm_failed}"
                 return rec
-            from grasping.llm_planner import LLMEndpointError, NoValidAnswerError
+            from grasping.llm_planner import LLMEndpointError, NoValidAnswerError, TiedVoteError
 
             say("LLM planning")
             t = time.perf_counter()
@@ -508,7 +508,7 @@ class SceneRunner:
                 self.llm_failed = str(err)
                 rec["error"] = f"LLM endpoint failed: {err}"
                 return rec
-            except NoValidAnswerError as err:
+            except (NoValidAnswerError, TiedVoteError) as err:
                 rec["error"] = f"no valid LLM answer: {err}"
                 return rec
             finally:

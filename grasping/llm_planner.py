@@ -15,8 +15,8 @@ This is the paper's "Integration with an LLM Planner" (Sec. V) and its appendix 
 4. :func:`aggregate` votes over the valid answers, separately for the action, for the (object, part)
    pair and, among pick & place answers, for the place target (the paper: "the pair that appears in a
    majority of the responses"). The winner is the most frequent candidate; ``has_majority`` says whether
-   it got more than half of the *requested* samples. A tie for the top count is broken by earliest first
-   appearance and reported (``tie_broken``, ``ties``). No valid answer at all raises
+   it got more than half of the *requested* samples. A tie for the top count is never guessed: it raises
+   :class:`TiedVoteError` naming the tied candidates. No valid answer at all raises
    :class:`NoValidAnswerError`.
 
 Decisions the paper leaves open, fixed here:
@@ -34,6 +34,9 @@ Decisions the paper leaves open, fixed here:
   (``Object list:``, ``Q:``) are ignored; any other extra line makes the answer invalid.
 - A request that still fails after its retries aborts the whole plan (an unreachable or failing
   endpoint would fail the remaining samples too).
+- ``timeout_s`` is a deadline for the whole plan (every sample and retry): a server that trickles its
+  answer a byte at a time cannot hold the planner past it, since the sockets of a request still open at
+  the deadline are shut down.
 
 Only the standard library is used (``urllib.request``); proxies from the environment are honoured
 except for loopback hosts.
@@ -46,6 +49,8 @@ import ipaddress
 import json
 import os
 import re
+import socket
+import threading
 import time
 import urllib.error
 import urllib.parse
@@ -67,6 +72,7 @@ __all__ = [
     "NoValidAnswerError",
     "ParsedAnswer",
     "TaskPlan",
+    "TiedVoteError",
     "Vote",
     "aggregate",
     "build_prompt",
@@ -312,12 +318,13 @@ class Vote:
     has_majority: bool
 
     @property
-    def tie_broken(self) -> bool:
+    def is_tie(self) -> bool:
         return len(self.tied) > 1
 
 
 def vote(candidates: Sequence[Hashable], num_samples: int) -> Vote:
-    """Most frequent candidate; ties go to the earliest first appearance and are reported.
+    """Most frequent candidate (the earliest first appearance among tied ones; ``tied`` lists them all, and
+    :func:`aggregate` refuses a tie rather than keep that one).
 
     ``has_majority`` is ``count > num_samples / 2`` with ``num_samples`` the number of samples asked for
     (invalid answers count against a majority).
@@ -352,10 +359,6 @@ class TaskPlan:
     count among valid pick & place answers."""
     invalid: List[Tuple[str, str]]
     """(raw answer, reason) for every answer that did not count."""
-    tie_broken: bool
-    """True if any of the votes had a tie for the top count (broken by earliest first appearance)."""
-    ties: Dict[str, Tuple[Hashable, ...]]
-    """For each vote that had a tie: the tied candidates, the chosen one first."""
     has_majority: bool
     """True if the action, the (object, part) pair and (for pick & place) the place each got more than
     ``num_samples / 2`` votes."""
@@ -387,6 +390,21 @@ class NoValidAnswerError(LLMPlannerError):
         self.invalid = invalid
 
 
+class TiedVoteError(LLMPlannerError):
+    """The vote has no single winner; ``ties`` maps each tied vote to its tied candidates."""
+
+    def __init__(self, message: str, ties: Dict[str, Tuple[Hashable, ...]]) -> None:
+        super().__init__(message)
+        self.ties = ties
+
+
+_VOTE_NAMES = {"action": "the action", "object_part": "the object and part", "place": "the place target"}
+
+
+def _candidate(value: Hashable) -> str:
+    return "; ".join(value) if isinstance(value, tuple) else str(value)
+
+
 class LLMEndpointError(LLMPlannerError):
     def __init__(self, message: str, url: str, status: Optional[int] = None, attempts: int = 1) -> None:
         super().__init__(message)
@@ -405,7 +423,8 @@ def aggregate(
     requests: int = 0,
     retries: int = 0,
 ) -> TaskPlan:
-    """Parse ``raw_answers`` and vote. Raises :class:`NoValidAnswerError` if none is valid."""
+    """Parse ``raw_answers`` and vote. Raises :class:`NoValidAnswerError` if none is valid and
+    :class:`TiedVoteError` if the action, the (object, part) pair or (for pick & place) the place ties."""
     names = tuple(_clean_objects(objects))
     n = len(raw_answers) if num_samples is None else num_samples
     answers = tuple(parse_answer(raw, names) for raw in raw_answers)
@@ -429,7 +448,13 @@ def aggregate(
     place = votes["place"].winner if action == PICK_AND_PLACE else None
     relevant = ["action", "object_part"] + (["place"] if action == PICK_AND_PLACE else [])
     majority = {k: votes[k].has_majority for k in relevant}
-    ties = {k: votes[k].tied for k in relevant if votes[k].tie_broken}
+    ties = {k: votes[k].tied for k in relevant if votes[k].is_tie}
+    if ties:
+        key, tied = next(iter(ties.items()))
+        names = ", ".join(repr(_candidate(c)) for c in tied[:-1]) + f" and {_candidate(tied[-1])!r}"
+        raise TiedVoteError(
+            f"The LLM's answers tie on {_VOTE_NAMES[key]}: {names} have {votes[key].count} votes each of {n}; a tie "
+            f"is never guessed: ask again, or word the task so that one answer fits.", ties)
     return TaskPlan(
         task=task,
         objects=names,
@@ -439,8 +464,6 @@ def aggregate(
         place=place,
         votes={k: v.counts for k, v in votes.items()},
         invalid=invalid,
-        tie_broken=bool(ties),
-        ties=ties,
         has_majority=all(majority.values()),
         majority=majority,
         num_samples=n,
@@ -509,12 +532,80 @@ _HINTS = {
 }
 
 
+class _Deadline:
+    """The sockets one request opened, shut down when its deadline passes: a blocked connect, header or body
+    read then returns at once, however slowly the server trickles bytes (per-read socket timeouts do not
+    bound a whole answer)."""
+
+    def __init__(self, seconds: float) -> None:
+        self._lock = threading.Lock()
+        self._sockets: List[socket.socket] = []
+        self.expired = False
+        self._timer = threading.Timer(max(seconds, 0.0), self._expire)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def add(self, sock: socket.socket) -> None:
+        with self._lock:
+            self._sockets.append(sock)
+            if self.expired:
+                _shutdown(sock)
+
+    def _expire(self) -> None:
+        with self._lock:
+            self.expired = True
+            for sock in self._sockets:
+                _shutdown(sock)
+
+    def cancel(self) -> None:
+        self._timer.cancel()
+
+
+def _shutdown(sock: socket.socket) -> None:
+    try:
+        sock.shutdown(socket.SHUT_RDWR)
+    except OSError:  # already closed
+        pass
+
+
+def _tracked(connection_class: type, client: "ChatCompletionsClient") -> type:
+    """``connection_class`` reporting each socket it connects to the client's current request deadline."""
+
+    class Tracked(connection_class):  # type: ignore[misc, valid-type]
+        def connect(self) -> None:
+            super().connect()
+            if client._deadline is not None:
+                client._deadline.add(self.sock)
+
+    return Tracked
+
+
+class _HTTPHandler(urllib.request.HTTPHandler):
+    def __init__(self, client: "ChatCompletionsClient") -> None:
+        super().__init__()
+        self._connection = _tracked(http.client.HTTPConnection, client)
+
+    def http_open(self, req):  # noqa: ANN001 - urllib's signature
+        return self.do_open(self._connection, req)
+
+
+class _HTTPSHandler(urllib.request.HTTPSHandler):
+    def __init__(self, client: "ChatCompletionsClient") -> None:
+        super().__init__()
+        self._connection = _tracked(http.client.HTTPSConnection, client)
+
+    def https_open(self, req):  # noqa: ANN001 - urllib's signature
+        return self.do_open(self._connection, req, context=self._context)
+
+
 class ChatCompletionsClient:
     """Minimal OpenAI-compatible chat-completions client: one completion per call, with retries.
 
-    Retried (up to ``max_retries`` times, sleeping ``retry_backoff_s * 2**i``): timeouts, connection
-    errors, HTTP 429 and 5xx. Any other HTTP error raises :class:`LLMEndpointError` at once with the
-    status and the server's message. ``requests`` and ``retries`` count what was sent.
+    Retried (up to ``max_retries`` times, sleeping ``retry_backoff_s * 2**i``) while the deadline allows:
+    connection errors, HTTP 429 and 5xx. Any other HTTP error raises :class:`LLMEndpointError` at once with
+    the status and the server's message. ``timeout_s`` bounds one :meth:`complete` call, retries included;
+    a caller with a deadline of its own (the planner's, over all samples) passes it instead.
+    ``requests`` and ``retries`` count what was sent.
     """
 
     def __init__(
@@ -524,7 +615,7 @@ class ChatCompletionsClient:
         api_key: Optional[str] = None,
         *,
         temperature: float = 0.7,
-        timeout_s: float = 30.0,
+        timeout_s: float = 120.0,
         max_retries: int = 3,
         retry_backoff_s: float = 0.5,
         sleep: Callable[[float], None] = time.sleep,
@@ -544,7 +635,10 @@ class ChatCompletionsClient:
         self.max_retries = max_retries
         self.retry_backoff_s = retry_backoff_s
         self._sleep = sleep
-        handlers = [urllib.request.ProxyHandler({})] if _is_loopback(parsed.hostname) else []
+        self._deadline: Optional[_Deadline] = None
+        handlers: List[Any] = [_HTTPHandler(self), _HTTPSHandler(self)]
+        if _is_loopback(parsed.hostname):
+            handlers.append(urllib.request.ProxyHandler({}))
         self._opener = urllib.request.build_opener(*handlers)
         self.requests = 0
         self.retries = 0
@@ -556,17 +650,37 @@ class ChatCompletionsClient:
             headers["Authorization"] = f"Bearer {self.api_key}"
         return urllib.request.Request(self.url, data=json.dumps(body).encode("utf-8"), headers=headers, method="POST")
 
-    def complete(self, prompt: str) -> str:
-        """One sampled completion of ``prompt`` (the text of ``choices[0].message.content``)."""
+    def _timed_out(self, budget_s: float, attempts: int) -> LLMEndpointError:
+        tries = f" in {attempts} attempt{'s' if attempts != 1 else ''}" if attempts else ""
+        return LLMEndpointError(
+            f"The LLM endpoint {self.url} did not answer within {budget_s:g} s{tries}; check that the server is "
+            f"up and model {self.model!r} is loaded, or raise the timeout (--timeout-s).", self.url, attempts=attempts)
+
+    def complete(self, prompt: str, deadline: Optional[float] = None, budget_s: Optional[float] = None) -> str:
+        """One sampled completion of ``prompt`` (the text of ``choices[0].message.content``), finished before
+        ``deadline`` (``time.monotonic()``; default ``timeout_s`` from now). ``budget_s`` is the whole
+        deadline's length, for the message."""
+        if deadline is None:
+            deadline, budget_s = time.monotonic() + self.timeout_s, self.timeout_s
+        budget_s = self.timeout_s if budget_s is None else budget_s
         attempts = self.max_retries + 1
         last: Tuple[str, Optional[int], str] = ("", None, "")  # kind, status, detail
+        made = 0
         for attempt in range(attempts):
             if attempt:
+                delay = self.retry_backoff_s * 2 ** (attempt - 1)
+                if time.monotonic() + delay >= deadline:
+                    break
                 self.retries += 1
-                self._sleep(self.retry_backoff_s * 2 ** (attempt - 1))
+                self._sleep(delay)
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise self._timed_out(budget_s, made)
             self.requests += 1
+            made += 1
+            guard = self._deadline = _Deadline(remaining)
             try:
-                with self._opener.open(self._request(prompt), timeout=self.timeout_s) as response:
+                with self._opener.open(self._request(prompt), timeout=remaining) as response:
                     payload = response.read()
             except urllib.error.HTTPError as err:
                 try:
@@ -583,39 +697,42 @@ class ChatCompletionsClient:
                     f"The LLM endpoint {self.url} answered HTTP {err.code} ({message}); {hint.format(model=self.model)}.",
                     self.url, status=err.code, attempts=attempt + 1,
                 ) from None
-            except urllib.error.URLError as err:
-                reason = err.reason
+            except (urllib.error.URLError, OSError, http.client.HTTPException) as err:
+                if guard.expired or time.monotonic() >= deadline:
+                    raise self._timed_out(budget_s, made) from None
+                reason = err.reason if isinstance(err, urllib.error.URLError) else err
                 if isinstance(reason, TimeoutError):
-                    last = ("timeout", None, "")
-                    continue
+                    raise self._timed_out(budget_s, made) from None
                 if "CERTIFICATE" in str(reason).upper():
                     raise LLMEndpointError(
                         f"The TLS certificate of the LLM endpoint {self.url} was rejected ({reason}); check the "
                         f"base URL or the system's CA certificates.", self.url, attempts=attempt + 1,
                     ) from None
-                last = ("connection", None, str(reason.strerror if isinstance(reason, OSError) and reason.strerror else reason))
+                if isinstance(reason, OSError) and reason.strerror:
+                    detail = str(reason.strerror)
+                elif isinstance(err, urllib.error.URLError):
+                    detail = str(reason)
+                else:  # reset, incomplete read, bad status line
+                    detail = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+                last = ("connection", None, detail)
                 continue
-            except TimeoutError:
-                last = ("timeout", None, "")
-                continue
-            except (OSError, http.client.HTTPException) as err:  # reset, incomplete read, bad status line
-                last = ("connection", None, f"{type(err).__name__}: {err}" if str(err) else type(err).__name__)
-                continue
+            finally:
+                guard.cancel()
+                self._deadline = None
+            if guard.expired:  # the answer was cut off at the deadline (a trickled header ends "complete")
+                raise self._timed_out(budget_s, made)
             return self._parse(payload, attempt + 1)
 
         kind, status, detail = last
-        tries = f"{attempts} attempt{'s' if attempts != 1 else ''}"
-        if kind == "timeout":
-            message = (f"The LLM endpoint {self.url} did not answer within {self.timeout_s:g} s in {tries};"
-                       f" check that the server is up and model {self.model!r} is loaded, or raise the timeout (--timeout-s).")
-        elif kind == "status":
+        tries = f"{made} attempt{'s' if made != 1 else ''}"
+        if kind == "status":
             what = "the API key's rate limit or quota" if status == 429 else "the server's logs"
             message = (f"The LLM endpoint {self.url} still answered HTTP {status} ({detail}) after {tries}; "
                        f"check {what} and try again later.")
         else:
             message = (f"Could not connect to the LLM endpoint {self.url} ({detail}) in {tries}; "
                        f"check that the server is running and the base URL (OPENAI_BASE_URL or --base-url).")
-        raise LLMEndpointError(message, self.url, status=status, attempts=attempts)
+        raise LLMEndpointError(message, self.url, status=status, attempts=made)
 
     def _parse(self, payload: bytes, attempts: int) -> str:
         try:
@@ -647,10 +764,10 @@ class LLMPlannerConfig:
     """Completions to vote over (the paper: seven), one request each."""
     temperature: float = 0.7
     """Sampling temperature; must be > 0 for the vote to mean anything."""
-    timeout_s: float = 30.0
-    """Per-request socket timeout."""
+    timeout_s: float = 120.0
+    """Deadline (s) for the whole plan: every sample and retry; a request still running then is cut off."""
     max_retries: int = 3
-    """Retries per sample on timeouts, connection errors, HTTP 429 and 5xx."""
+    """Retries per sample on connection errors, HTTP 429 and 5xx (while the deadline allows)."""
     retry_backoff_s: float = 0.5
     """First retry delay; doubled on each further retry."""
 
@@ -682,14 +799,16 @@ class LLMPlanner:
     ) -> TaskPlan:
         """Sample ``num_samples`` completions one after another and vote.
 
-        Raises :class:`LLMEndpointError` if a request fails after its retries and
-        :class:`NoValidAnswerError` if no answer is valid. ``on_answer(i, raw)`` is called per sample.
+        Raises :class:`LLMEndpointError` if a request fails after its retries or the ``timeout_s`` deadline
+        passes, :class:`NoValidAnswerError` if no answer is valid and :class:`TiedVoteError` on a tie.
+        ``on_answer(i, raw)`` is called per sample.
         """
         prompt = build_prompt(task, objects)
         requests0, retries0 = self.client.requests, self.client.retries
+        deadline = time.monotonic() + self.config.timeout_s
         raw_answers: List[str] = []
         for i in range(self.config.num_samples):
-            raw = self.client.complete(prompt)
+            raw = self.client.complete(prompt, deadline=deadline, budget_s=self.config.timeout_s)
             raw_answers.append(raw)
             if on_answer is not None:
                 on_answer(i, raw)

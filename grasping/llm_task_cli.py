@@ -4,7 +4,8 @@ Example: lerftogo-task --task "uncork the wine" --objects "wine, saucepan, corks
 
 The endpoint is any OpenAI-compatible chat-completions API (OpenAI, vLLM, llama.cpp server, Ollama's
 ``/v1``...). Defaults come from ``OPENAI_BASE_URL``, ``OPENAI_MODEL`` and ``OPENAI_API_KEY``.
-Exit status: 0 with a plan, 1 when the endpoint fails or no answer is valid, 2 on bad arguments.
+Exit status: 0 with a plan, 1 when the endpoint fails, misses the ``--timeout-s`` deadline, no answer is
+valid or the vote ties (a tie is never guessed), 2 on bad arguments, 130 when interrupted.
 """
 
 from __future__ import annotations
@@ -41,10 +42,10 @@ class TaskCliArgs:
     samples: int = 7
     """Completions to vote over, one request each."""
     temperature: float = 0.7
-    timeout_s: float = 30.0
-    """Per-request timeout in seconds."""
+    timeout_s: float = 120.0
+    """Deadline in seconds for the whole vote: every sample and retry."""
     max_retries: int = 3
-    """Retries per request on timeouts, connection errors, HTTP 429 and 5xx."""
+    """Retries per request on connection errors, HTTP 429 and 5xx (while the deadline allows)."""
     show_prompt: bool = False
     """Print the prompt sent to the LLM."""
     show_answers: bool = False
@@ -108,10 +109,6 @@ def print_plan(plan: TaskPlan, console: Console) -> None:
     console.print(f"{plan.num_valid} valid of {n} answers; {plan.requests} request{'s' if plan.requests != 1 else ''}, "
                   f"{plan.retries} {'retry' if plan.retries == 1 else 'retries'}", highlight=False)
 
-    for key, tied in plan.ties.items():
-        names = ", ".join(repr(_fmt(c)) for c in tied)
-        console.print(f"[yellow]tie[/yellow] in the {key.replace('_', ' ')} vote between {e(names)}; "
-                      f"kept {e(repr(_fmt(tied[0])))}, the first to appear", highlight=False, soft_wrap=True)
     for key, ok in plan.majority.items():
         if not ok:
             console.print(f"[yellow]no majority[/yellow] for the {key.replace('_', ' ')}: the winner has "
@@ -143,7 +140,7 @@ def main(args: TaskCliArgs, console: Optional[Console] = None, err_console: Opti
     try:
         with console.status(f"asking {planner.config.model} at {planner.client.url} for {planner.config.num_samples} answers"):
             plan = planner.plan(args.task, objects, on_answer=on_answer)
-    except LLMPlannerError as err:  # endpoint failures and NoValidAnswerError
+    except LLMPlannerError as err:  # endpoint failures, NoValidAnswerError, TiedVoteError
         err_console.print(f"[bold red]error:[/bold red] {escape(str(err))}", highlight=False, soft_wrap=True)
         return 1
     print_plan(plan, console)

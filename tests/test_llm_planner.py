@@ -27,6 +27,7 @@ from grasping.llm_planner import (
     LLMPlanner,
     LLMPlannerConfig,
     NoValidAnswerError,
+    TiedVoteError,
     aggregate,
     build_prompt,
     normalize_action,
@@ -50,7 +51,10 @@ class FakeLLM:
     - ``"text"``: HTTP 200 with a chat completion whose content is the text;
     - ``("status", code, message)``: that HTTP status with an OpenAI-style error body;
     - ``("sleep", seconds, text)``: wait, then answer the text (the client has usually given up);
-    - ``("raw", bytes)``: HTTP 200 with that body.
+    - ``("raw", bytes)``: HTTP 200 with that body;
+    - ``("trickle", seconds, text)``: the status line and headers at once, then the answer's body one byte
+      every ``seconds`` (each read returns in time, the whole answer takes long);
+    - ``("trickle_headers", seconds)``: the status line and headers one byte every ``seconds``.
     An exhausted script answers HTTP 418, which the client does not retry.
     """
 
@@ -80,6 +84,22 @@ class FakeLLM:
                         self._send(200, {"choices": [{"message": {"role": "assistant", "content": step[2]}}]})
                     elif step[0] == "raw":
                         self._send_bytes(200, step[1], "text/html")
+                    elif step[0] == "trickle":
+                        data = json.dumps({"choices": [{"message": {"role": "assistant", "content": step[2]}}]}).encode()
+                        self.send_response(200)
+                        self.send_header("Content-Type", "application/json")
+                        self.send_header("Content-Length", str(len(data)))
+                        self.end_headers()
+                        for i in range(len(data)):
+                            if fake.stop.wait(step[1]):
+                                return
+                            self.wfile.write(data[i:i + 1])
+                    elif step[0] == "trickle_headers":
+                        head = b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nX-Padding: " + b"x" * 2000 + b"\r\n"
+                        for i in range(len(head)):
+                            if fake.stop.wait(step[1]):
+                                return
+                            self.wfile.write(head[i:i + 1])
                 except (BrokenPipeError, ConnectionResetError):
                     pass  # the client timed out and went away
 
@@ -242,10 +262,10 @@ def test_pick_and_place_spellings_are_normalised(text):
 
 def test_vote_majority_and_deterministic_ties():
     v = vote(["a", "b", "a", "a"], num_samples=7)
-    assert v.winner == "a" and v.count == 3 and not v.has_majority and not v.tie_broken
+    assert v.winner == "a" and v.count == 3 and not v.has_majority and not v.is_tie
     assert vote(["a"] * 4, num_samples=7).has_majority
     tie = vote(["b", "a", "a", "b", "c"], num_samples=5)
-    assert tie.winner == "b" and tie.tie_broken and tie.tied == ("b", "a")  # earliest first appearance wins
+    assert tie.is_tie and tie.tied == ("b", "a")  # in order of first appearance
     assert vote(["a", "b", "a", "b", "c"], num_samples=5).winner == "a"
     empty = vote([], num_samples=7)
     assert empty.winner is None and empty.count == 0
@@ -263,7 +283,7 @@ def test_aggregate_counts_votes_and_reports_invalid():
     assert plan.votes["object_part"] == {("wine", "cork"): 5, ("corkscrew", "handle"): 1}
     assert plan.votes["action"] == {"grasp": 5, "twist": 1}
     assert plan.invalid == [(raws[-1], "object 'bottle' is not in the object list")]
-    assert plan.has_majority and not plan.tie_broken and plan.num_valid == 6 and plan.num_samples == 7
+    assert plan.has_majority and plan.num_valid == 6 and plan.num_samples == 7
 
 
 def test_aggregate_without_a_valid_answer_raises_with_the_reasons():
@@ -289,7 +309,7 @@ def test_plan_votes_over_seven_sampled_answers(fake: FakeLLM):
     plan = planner(fake.base_url).plan(TASK, OBJECTS)
     assert (plan.action, plan.object, plan.part, plan.query) == ("grasp", "wine", "cork", "wine; cork")
     assert plan.votes["object_part"][("wine", "cork")] == 5 and plan.votes["action"]["grasp"] == 5
-    assert plan.has_majority and not plan.tie_broken
+    assert plan.has_majority
     assert plan.invalid == [("grasp\nSequence: 1. champagne 2. cork", "object 'champagne' is not in the object list")]
     assert plan.requests == 7 and plan.retries == 0 and len(fake.requests) == 7
 
@@ -305,15 +325,18 @@ def test_plan_votes_over_seven_sampled_answers(fake: FakeLLM):
     assert "Object list: ['wine', 'saucepan', 'corkscrew']\nQ: How can I safely uncork the wine?" in sent
 
 
-def test_tie_is_broken_deterministically_and_reported(fake: FakeLLM):
+def test_a_tie_is_never_guessed(fake: FakeLLM):
     fake.push("grasp\nSequence: 1. corkscrew 2. handle", "grasp\nSequence: 1. wine 2. cork",
               "grasp\nSequence: 1. wine 2. cork", "twist\nSequence: 1. corkscrew 2. handle")
-    plan = planner(fake.base_url, num_samples=4, api_key=None).plan(TASK, OBJECTS)
-    assert (plan.object, plan.part) == ("corkscrew", "handle")  # first to appear among the tied
-    assert plan.tie_broken and plan.ties == {"object_part": (("corkscrew", "handle"), ("wine", "cork"))}
-    assert plan.action == "grasp" and plan.majority == {"action": True, "object_part": False}
-    assert not plan.has_majority
+    with pytest.raises(TiedVoteError) as info:
+        planner(fake.base_url, num_samples=4, api_key=None).plan(TASK, OBJECTS)
+    assert info.value.ties == {"object_part": (("corkscrew", "handle"), ("wine", "cork"))}
+    assert str(info.value) == ("The LLM's answers tie on the object and part: 'corkscrew; handle' and 'wine; cork' have "
+                               "2 votes each of 4; a tie is never guessed: ask again, or word the task so that one "
+                               "answer fits.")
     assert "Authorization" not in fake.requests[0]["headers"]  # no key for a local server
+    with pytest.raises(TiedVoteError, match="tie on the action: 'grasp' and 'twist' have 3 votes each of 7"):
+        aggregate(TASK, OBJECTS, ["grasp\nSequence: 1. wine 2. cork"] * 3 + ["twist\nSequence: 1. wine 2. cork"] * 3 + [""])
 
 
 def test_pick_and_place_votes_for_the_place_target(fake: FakeLLM):
@@ -335,22 +358,35 @@ def test_http_500_and_429_are_retried(fake: FakeLLM):
     assert all(r["json"] == fake.requests[0]["json"] for r in fake.requests)
 
 
-def test_slow_answer_times_out_and_is_retried(fake: FakeLLM):
-    fake.push(("sleep", 2.0, "grasp\nSequence: 1. corkscrew 2. handle"), "grasp\nSequence: 1. wine 2. cork")
+@pytest.mark.parametrize("step", [("sleep", 5.0, "grasp\nSequence: 1. wine 2. cork"),
+                                  ("trickle", 0.02, "grasp\nSequence: 1. wine 2. cork"), ("trickle_headers", 0.02)],
+                         ids=["silent", "trickling-body", "trickling-headers"])
+def test_timeout_is_a_deadline_a_slow_server_cannot_stretch(fake: FakeLLM, step):
+    """Every read of a trickling answer returns within any per-read timeout; the deadline still holds."""
+    fake.push(step, *["grasp\nSequence: 1. wine 2. cork"] * 3)
     start = time.monotonic()
-    plan = planner(fake.base_url, num_samples=1, timeout_s=0.3).plan(TASK, OBJECTS)
-    assert plan.query == "wine; cork" and plan.retries == 1 and len(fake.requests) == 2
-    assert time.monotonic() - start < 1.5
+    with pytest.raises(LLMEndpointError, match=r"did not answer within 0\.5 s in 1 attempt; check that the server is up"):
+        planner(fake.base_url, num_samples=1, timeout_s=0.5).plan(TASK, OBJECTS)
+    assert 0.45 < time.monotonic() - start < 1.0
+    assert len(fake.requests) == 1  # a timed-out request is not retried past the deadline
 
 
-def test_endpoint_that_keeps_timing_out_names_the_problem(fake: FakeLLM):
+def test_the_deadline_covers_all_samples(fake: FakeLLM):
+    fake.push(*[("sleep", 0.2, "grasp\nSequence: 1. wine 2. cork")] * 7)
+    start = time.monotonic()
+    with pytest.raises(LLMEndpointError, match=r"did not answer within 0\.5 s"):
+        planner(fake.base_url, num_samples=7, timeout_s=0.5).plan(TASK, OBJECTS)
+    assert time.monotonic() - start < 1.0 and len(fake.requests) == 3
+
+
+def test_endpoint_that_does_not_answer_names_the_problem(fake: FakeLLM):
     fake.push(("sleep", 2.0, "x"), ("sleep", 2.0, "x"))
     with pytest.raises(LLMEndpointError) as info:
         planner(fake.base_url, max_retries=1, timeout_s=0.2).plan(TASK, OBJECTS)
     assert one_sentence(str(info.value)) == (
-        f"The LLM endpoint {fake.base_url}/chat/completions did not answer within 0.2 s in 2 attempts; check that "
+        f"The LLM endpoint {fake.base_url}/chat/completions did not answer within 0.2 s in 1 attempt; check that "
         f"the server is up and model 'fake-model' is loaded, or raise the timeout (--timeout-s).")
-    assert len(fake.requests) == 2
+    assert len(fake.requests) == 1
 
 
 def test_http_401_is_not_retried_and_names_the_status(fake: FakeLLM):
@@ -374,13 +410,21 @@ def test_http_404_points_at_the_model_name(fake: FakeLLM):
 def test_persistent_5xx_gives_up_after_the_retries_with_exponential_backoff(fake: FakeLLM):
     fake.push(*[("status", 503, "overloaded")] * 4)
     sleeps: List[float] = []
-    client = ChatCompletionsClient(fake.base_url, "fake-model", timeout_s=0.3, max_retries=3, retry_backoff_s=0.5,
+    client = ChatCompletionsClient(fake.base_url, "fake-model", timeout_s=10.0, max_retries=3, retry_backoff_s=0.5,
                                    sleep=sleeps.append)
     with pytest.raises(LLMEndpointError) as info:
         client.complete("hello")
     assert sleeps == [0.5, 1.0, 2.0] and client.requests == 4 and client.retries == 3
     assert str(info.value) == (f"The LLM endpoint {fake.base_url}/chat/completions still answered HTTP 503 "
                                f"(overloaded) after 4 attempts; check the server's logs and try again later.")
+    # no back-off sleep runs past the deadline
+    fake.push(*[("status", 503, "overloaded")] * 4)
+    sleeps.clear()
+    short = ChatCompletionsClient(fake.base_url, "fake-model", timeout_s=0.8, max_retries=3, retry_backoff_s=0.5,
+                                  sleep=sleeps.append)
+    with pytest.raises(LLMEndpointError, match="after 2 attempts"):
+        short.complete("hello")
+    assert sleeps == [0.5]
 
 
 def test_connection_refused_is_retried_then_names_the_url():
@@ -419,7 +463,7 @@ def test_config_defaults_come_from_the_environment(monkeypatch: pytest.MonkeyPat
     config = LLMPlannerConfig()
     assert (config.base_url, config.model, config.api_key) == (DEFAULT_BASE_URL, DEFAULT_MODEL, None)
     assert (config.num_samples, config.temperature, config.timeout_s, config.max_retries,
-            config.retry_backoff_s) == (7, 0.7, 30.0, 3, 0.5)
+            config.retry_backoff_s) == (7, 0.7, 120.0, 3, 0.5)
     with pytest.raises(ValueError, match="no API key for https://api.openai.com/v1; set OPENAI_API_KEY"):
         config.setup()
 
@@ -474,13 +518,14 @@ def test_cli_prints_the_plan_and_votes(fake: FakeLLM, capsys: pytest.CaptureFixt
     assert "invalid answer 'grasp Sequence: 1. beer 2. cap': object 'beer' is not in the object list" in out
 
 
-def test_cli_reports_ties(fake: FakeLLM, capsys: pytest.CaptureFixture):
+def test_cli_exits_1_on_a_tie(fake: FakeLLM, capsys: pytest.CaptureFixture):
     fake.push("grasp\nSequence: 1. wine 2. cork", "grasp\nSequence: 1. corkscrew 2. handle")
-    assert main(cli_args(fake.base_url, samples=2)) == 0
-    out = one_sentence(capsys.readouterr().out)
-    assert ("tie in the object part vote between 'wine; cork', 'corkscrew; handle'; kept 'wine; cork', "
-            "the first to appear") in out
-    assert "no majority for the object part: the winner has 1 of 2 votes" in out
+    assert main(cli_args(fake.base_url, samples=2)) == 1
+    captured = capsys.readouterr()
+    err = one_sentence(captured.err)
+    assert err == ("error: The LLM's answers tie on the object and part: 'wine; cork' and 'corkscrew; handle' have 1 "
+                   "votes each of 2; a tie is never guessed: ask again, or word the task so that one answer fits.")
+    assert "query" not in captured.out
 
 
 def test_cli_exits_nonzero_with_one_sentence_when_unreachable(capsys: pytest.CaptureFixture):
