@@ -14,7 +14,6 @@ the part is one of that object's parts; otherwise only the simulation's outcome 
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from pathlib import Path
 from typing import Any, Dict, Literal, Optional, Tuple
@@ -26,6 +25,7 @@ from benchmarks.lerftogo_bench import (MAIN_VARIANT, BenchConfig, BenchError, Ca
                                        quiet_dependency_warnings, run_bench)
 from benchmarks.suite import BenchQuery, BenchSuite, canonical_part
 from grasping.scene import parse_query
+from robot.cli_exit import exit_with
 from robot.sim.scene import Scene, SceneError, load_scene
 
 __all__ = ["DemoConfig", "entrypoint", "main"]
@@ -132,7 +132,7 @@ def main(config: DemoConfig, console: Console = CONSOLE) -> int:
 
 def entrypoint() -> None:
     quiet_dependency_warnings()
-    sys.exit(main(tyro.cli(DemoConfig, description=__doc__)))
+    exit_with(lambda: main(tyro.cli(DemoConfig, description=__doc__)))  # Ctrl-C: 130, no traceback
 
 
 if __name__ == "__main__":

@@ -37,7 +37,6 @@ import platform
 import re
 import shutil
 import subprocess
-import sys
 import time
 import warnings
 from collections import Counter
@@ -56,6 +55,7 @@ from benchmarks.bench_figure import FigureConfig, png_bytes, query_panel, scene_
 from benchmarks.bench_report import VARIANTS, markdown, summarize, write_atomic
 from benchmarks.judging import JudgingConfig, judge_grasps
 from benchmarks.suite import BenchQuery, BenchSuite, SuiteError, load_suite
+from robot.cli_exit import exit_with
 
 __all__ = ["ABLATIONS", "BenchConfig", "BenchError", "CaptureSettings", "RunPlan", "entrypoint", "main", "make_plan", "plan_run",
            "run_bench"]
@@ -768,7 +768,7 @@ def main(config: BenchConfig, console: Console = CONSOLE) -> int:
 
 def entrypoint() -> None:
     quiet_dependency_warnings()
-    sys.exit(main(tyro.cli(BenchConfig, description=__doc__)))
+    exit_with(lambda: main(tyro.cli(BenchConfig, description=__doc__)))  # Ctrl-C: 130, no traceback
 
 
 if __name__ == "__main__":

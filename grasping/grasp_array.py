@@ -230,10 +230,16 @@ def save_grasps(path: Union[str, Path], grasps: GraspArray, meta: Optional[Dict[
 
 
 def load_grasps(path: Union[str, Path]) -> Tuple[GraspArray, Dict[str, Any]]:
-    """Grasps and metadata (``{}`` if the JSON file is missing)."""
+    """Grasps and metadata (``{}`` if the JSON file is missing); ValueError naming the file otherwise."""
     npy, js = _paths(path)
-    g = check_grasps(np.load(npy, allow_pickle=False))
-    meta: Dict[str, Any] = json.loads(js.read_text()) if js.exists() else {}
+    try:
+        g = check_grasps(np.load(npy, allow_pickle=False))
+    except (ValueError, OSError, EOFError) as err:  # unreadable, pickled, truncated, wrong shape
+        raise ValueError(f"{npy}: not a grasp array ({err})") from None
+    try:
+        meta: Dict[str, Any] = json.loads(js.read_text()) if js.exists() else {}
+    except (ValueError, OSError) as err:  # JSONDecodeError is a ValueError
+        raise ValueError(f"{js} is not readable JSON ({err})") from None
     if meta.get("num_grasps", g.shape[0]) != g.shape[0]:
         raise ValueError(f"{js} describes {meta['num_grasps']} grasps but {npy} holds {g.shape[0]}")
     return g, meta

@@ -8,12 +8,13 @@ Examples::
 
 Writes ``grasps.npy`` (N, 17, best first), ``grasps.json`` (query, score parts, timings, provenance),
 ``scene_relevancy.ply``, ``object_mask.ply`` and ``top_down.png`` into ``--output``.
-Exit status: 0 with grasps; 1 when the object is not found or no grasp exists; 2 on bad input.
+Exit status: 0 with grasps; 1 when the object is not found, no grasp exists, the LLM fails or the
+results cannot be written (a full disk: nothing is left behind); 2 on bad input, the output folder's
+writability included (checked before any work); 130 when interrupted.
 """
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +27,7 @@ from rich.table import Table
 
 from grasping.grasp_query import GraspQueryConfig, NoGraspError
 from grasping.object_extraction import ObjectNotFoundError
+from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
 
 __all__ = ["GraspCliArgs", "entrypoint", "main"]
 
@@ -110,7 +112,7 @@ def resolve_query(args: GraspCliArgs, scene_objects: List[str], console: Console
 
 
 def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
-    from grasping.grasp_export import write_grasp_result
+    from grasping.grasp_export import ResultWriteError, check_destination, write_grasp_result
     from grasping.grasp_query import run_grasp_query
     from grasping.llm_planner import LLMPlannerError
     from grasping.ranking import RankingConfig
@@ -123,26 +125,28 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
         return code
 
     out = Path(args.output)
-    if out.exists() and not args.overwrite and (not out.is_dir() or any(out.iterdir())):
-        return fail(f"{out} exists and is not empty; pass --overwrite to replace it", 2)
+    try:
+        check_destination(out, overwrite=args.overwrite)  # before the slow work, not after it
+    except (FileExistsError, PermissionError) as e:
+        return fail(str(e), EXIT_BAD_INPUT)
     if not 0.0 <= args.semantic_weight <= 1.0:
-        return fail(f"--semantic-weight must lie in [0, 1], got {args.semantic_weight}", 2)
+        return fail(f"--semantic-weight must lie in [0, 1], got {args.semantic_weight}", EXIT_BAD_INPUT)
     if args.query is not None:  # a malformed query fails before the (slow) scene is loaded
         try:
             from grasping.scene import parse_query
 
             parse_query(args.query)
         except ValueError as e:
-            return fail(str(e), 2)
+            return fail(str(e), EXIT_BAD_INPUT)
     t0 = time.perf_counter()
     try:
         with console.status("loading the scene"):
             scene = _load_scene(args)
         obj, part, llm = resolve_query(args, scene.object_names(), console)
     except (ValueError, FileNotFoundError) as e:
-        return fail(str(e), 2)
+        return fail(str(e), EXIT_BAD_INPUT)
     except LLMPlannerError as e:
-        return fail(str(e), 1)
+        return fail(str(e), EXIT_FAILURE)
     t_load = time.perf_counter() - t0
     config = GraspQueryConfig(planner=args.planner, semantics=args.semantics,
                               ranking=RankingConfig(semantic_weight=args.semantic_weight, geometric_weight=1 - args.semantic_weight))
@@ -156,9 +160,9 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
     try:
         result = run_grasp_query(scene, obj, part, config, progress=lambda stage: status.update(stage.replace("_", " ")))
     except (ObjectNotFoundError, NoGraspError) as e:
-        return fail(str(e), 1)
+        return fail(str(e), EXIT_FAILURE)
     except ValueError as e:
-        return fail(str(e), 2)
+        return fail(str(e), EXIT_BAD_INPUT)
     finally:
         status.stop()
     result.timings["load_scene_s"] = t_load
@@ -166,8 +170,10 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
                   "scene_gt": str(args.scene_gt) if args.scene_gt else None, "planner": args.planner, "llm": llm}
     try:
         write_grasp_result(result, out, provenance=provenance, overwrite=args.overwrite)
-    except (FileExistsError, OSError) as e:
-        return fail(str(e), 2)
+    except FileExistsError as e:  # appeared while the query ran
+        return fail(str(e), EXIT_BAD_INPUT)
+    except ResultWriteError as e:
+        return fail(str(e), EXIT_FAILURE)
 
     table = Table(title=f"top {min(args.top_k, len(result.grasps))} of {len(result.grasps)} grasps")
     for col in ("rank", "score", "semantic", "geometric", "points", "width (mm)", "centre (m)"):
@@ -179,13 +185,12 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
                       f"{g[1] * 1000:.0f}", " ".join(f"{x:+.3f}" for x in g[13:16]))
     console.print(table)
     stages = ", ".join(f"{k.removesuffix('_s').replace('_', ' ')} {v:.1f} s" for k, v in result.timings.items() if "." not in k)
-    console.print(f"{stages}; written to {out}", highlight=False, soft_wrap=True)
+    console.print(f"{escape(stages)}; written to {escape(str(out))}", highlight=False, soft_wrap=True)
     return 0
 
 
 def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
-    args = tyro.cli(GraspCliArgs, args=argv, description=__doc__)
-    sys.exit(main(args))
+    exit_with(lambda: main(tyro.cli(GraspCliArgs, args=argv, description=__doc__)))
 
 
 if __name__ == "__main__":

@@ -7,6 +7,8 @@
 ``DIR/top_down.png``      the top-down render with the foreground and the object mask outlined
 
 The folder is staged beside its destination and renamed into place: a failure leaves nothing behind.
+:func:`check_destination` tries the destination's folder before the (slow) query runs; a write that
+still fails (a full disk) raises :class:`ResultWriteError`, one sentence naming the file.
 """
 
 from __future__ import annotations
@@ -20,13 +22,33 @@ from pathlib import Path
 from typing import Any, Dict, Optional
 
 import numpy as np
-import open3d as o3d
 from PIL import Image
 
 from grasping.grasp_array import save_grasps
 from grasping.grasp_query import GraspQueryResult
 
-__all__ = ["relevancy_colors", "write_grasp_result"]
+__all__ = ["ResultWriteError", "check_destination", "relevancy_colors", "write_grasp_result"]
+
+
+class ResultWriteError(RuntimeError):
+    """Writing the results failed part-way (e.g. the disk filled up); nothing was left behind."""
+
+
+def check_destination(output: Path, overwrite: bool = False) -> None:
+    """Raise ``FileExistsError`` / ``PermissionError`` (one sentence) unless ``output`` can be written: a probe
+    file in the nearest existing folder above it, where the results are staged (permission bits lie to root)."""
+    output = Path(output)
+    if output.exists() and not overwrite and (not output.is_dir() or any(output.iterdir())):
+        raise FileExistsError(f"{output} exists and is not empty; pass --overwrite to replace it")
+    folder = output.parent
+    while not folder.exists():
+        folder = folder.parent
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".probe", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise PermissionError(f"cannot write {output}: the folder {folder} is not writable ({err.strerror or err})") from None
 
 
 def relevancy_colors(values: np.ndarray) -> np.ndarray:
@@ -40,12 +62,29 @@ def relevancy_colors(values: np.ndarray) -> np.ndarray:
 
 
 def _write_ply(path: Path, points: np.ndarray, colors: np.ndarray, normals: Optional[np.ndarray] = None) -> None:
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    pc.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(colors, dtype=np.float64), 0, 1))
+    """Binary little-endian PLY (x y z [nx ny nz] as float64, red green blue as uchar), as Open3D writes it.
+    Written with numpy, so a failed write raises ``OSError`` with its cause (Open3D's RPly prints a line per
+    failed element and only returns False)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     if normals is not None:
-        pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
-    if not o3d.io.write_point_cloud(str(path), pc, write_ascii=False):
-        raise OSError(f"could not write {path}")
+        fields += [("nx", "<f8"), ("ny", "<f8"), ("nz", "<f8")]
+    fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rows = np.empty(len(points), dtype=np.dtype(fields))
+    rows["x"], rows["y"], rows["z"] = points.T
+    if normals is not None:
+        rows["nx"], rows["ny"], rows["nz"] = np.asarray(normals, dtype=np.float64).reshape(-1, 3).T
+    rgb = np.round(np.clip(np.asarray(colors, dtype=np.float64).reshape(-1, 3), 0, 1) * 255).astype(np.uint8)
+    rows["red"], rows["green"], rows["blue"] = rgb.T
+    kinds = {"<f8": "double", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
+    header += [f"property {kinds[t]} {name}" for name, t in fields] + ["end_header", ""]
+    try:
+        with open(path, "wb") as f:
+            f.write("\n".join(header).encode("ascii"))
+            f.write(rows.tobytes())
+    except OSError as err:  # a failed write() names no file: say which one
+        raise OSError(err.errno, err.strerror, str(path)) from None
 
 
 def _top_down_png(result: GraspQueryResult, path: Path) -> None:
@@ -70,12 +109,16 @@ def _top_down_png(result: GraspQueryResult, path: Path) -> None:
 
 def write_grasp_result(result: GraspQueryResult, output: Path, provenance: Optional[Dict[str, Any]] = None,
                        overwrite: bool = False) -> Path:
-    """Write everything into ``output`` (atomically); returns the folder."""
+    """Write everything into ``output`` (atomically); returns the folder. ``ResultWriteError`` when a write
+    fails (nothing is left behind)."""
     output = Path(output)
     if output.exists() and not overwrite and any(output.iterdir()):
         raise FileExistsError(f"{output} exists and is not empty; pass --overwrite to replace it")
-    output.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{output.name}.", dir=output.parent))
+    try:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{output.name}.", dir=output.parent))
+    except OSError as err:
+        raise ResultWriteError(f"could not write the results to {output}: {err.strerror or err}") from None
     try:
         r = result.ranked
         meta: Dict[str, Any] = {
@@ -108,6 +151,11 @@ def write_grasp_result(result: GraspQueryResult, output: Path, provenance: Optio
         if output.exists():
             shutil.rmtree(output)
         os.replace(stage, output)
+    except OSError as err:
+        shutil.rmtree(stage, ignore_errors=True)
+        name = Path(err.filename).name if err.filename else None
+        where = f"{output / name}" if name and Path(err.filename).parent == stage else str(output)
+        raise ResultWriteError(f"could not write {where}: {err.strerror or err}") from None
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise

@@ -15,7 +15,6 @@ so tests drive the same code paths headless.
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -36,6 +35,7 @@ from grasping.object_extraction import ObjectNotFoundError
 from grasping.ranking import RankedGrasps, RankingConfig
 from grasping.scene import GraspScene, parse_query
 from grasping.scene_cloud import SceneCloud, scene_point_cloud
+from robot.cli_exit import exit_with
 
 __all__ = [
     "CLOUD_NODE",
@@ -492,7 +492,7 @@ def main(args: GraspViewerCliArgs, console: Optional[Console] = None, serve_fore
 
 
 def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
-    sys.exit(main(tyro.cli(GraspViewerCliArgs, args=argv, description=__doc__)))
+    exit_with(lambda: main(tyro.cli(GraspViewerCliArgs, args=argv, description=__doc__)))
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import open3d as o3d
@@ -107,6 +107,14 @@ def _flat(hits: Sequence[list]) -> Tuple[np.ndarray, np.ndarray]:
     return np.repeat(np.arange(len(hits)), lengths), cols
 
 
+def _read_json(path: Path, text: Optional[str] = None) -> Any:
+    """A JSON file of the capture; ValueError naming it when it is missing or damaged."""
+    try:
+        return json.loads(path.read_text() if text is None else text)
+    except (ValueError, OSError) as err:  # JSONDecodeError is a ValueError
+        raise ValueError(f"{path} is not readable JSON ({err}): capture the scene again") from None
+
+
 class GroundTruthScene:
     """The ground truth of a ``lerftogo-sim-capture`` output directory, queryable like a trained model."""
 
@@ -119,8 +127,8 @@ class GroundTruthScene:
             raise FileNotFoundError(f"{self.capture_dir} has no ground_truth/manifest.json: --scene-gt needs the output "
                                     f"directory of lerftogo-sim-capture")
         manifest_text = manifest_path.read_text()
-        self.manifest = json.loads(manifest_text)
-        self.scene_spec = json.loads((gt / "scene.json").read_text())
+        self.manifest = _read_json(manifest_path, manifest_text)
+        self.scene_spec = _read_json(gt / "scene.json")
         self.name = str(self.manifest.get("scene", self.capture_dir.name))
         self.feature_source = "oracle (ground-truth scene: oracle-clip + oracle-dino rules in 3D)"
         self.query_scales = tuple(config.query_scales)

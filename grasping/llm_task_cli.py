@@ -10,7 +10,6 @@ valid or the vote ties (a tie is never guessed), 2 on bad arguments, 130 when in
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from typing import List, Optional, Sequence
 
@@ -25,6 +24,7 @@ from grasping.llm_planner import (
     TaskPlan,
     build_prompt,
 )
+from robot.cli_exit import exit_with
 
 
 @dataclass
@@ -148,8 +148,7 @@ def main(args: TaskCliArgs, console: Optional[Console] = None, err_console: Opti
 
 
 def entrypoint(argv: Optional[Sequence[str]] = None) -> None:
-    args = tyro.cli(TaskCliArgs, args=argv, description=__doc__)
-    sys.exit(main(args))
+    exit_with(lambda: main(tyro.cli(TaskCliArgs, args=argv, description=__doc__)))
 
 
 if __name__ == "__main__":

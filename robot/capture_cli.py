@@ -4,20 +4,25 @@ The arm sweeps the paper's hemispherical trajectory (radius 45 cm, azimuth +-100
 30–75 deg, 15 cm/s, 3 Hz), blurry frames are dropped, and the output directory appears only when the capture has
 finished. ``--dry-run`` plans and checks the whole sweep (reachability, table clearance, workspace box,
 speed limits) and moves nothing.
+
+Exit status: 0 when the dataset was written (or the dry run passed), 1 when the robot, the camera or the
+disk failed during the capture, 2 on bad input (files, arguments, limits, an unwritable output folder),
+130 when interrupted.
 """
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
 import tyro
 from rich.console import Console
+from rich.markup import escape
 
 from robot.capture.camera import CameraIntrinsics
-from robot.capture.dataset_writer import DatasetExistsError
+from robot.capture.dataset_writer import DatasetExistsError, OutputFolderError, os_error_sentence
+from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
 from robot.capture_loop import CaptureLoopConfig, OpenCVCamera, load_hand_eye, nominal_hand_eye
 from robot.ur_driver import LimitViolation, MotionFailed, RobotStoppedError, URDriverConfig
 
@@ -72,12 +77,16 @@ def main(config: CaptureCLIConfig) -> int:
         with driver_cfg.setup() as driver:
             loop = config.capture.setup(driver, camera, intrinsics, T_flange_camera)
             result = loop.run(config.output, overwrite=config.overwrite)
-    except (ValueError, DatasetExistsError, LimitViolation) as err:
-        CONSOLE.print(f"[bold red]error:[/bold red] {err}")
-        return 2
+    except (ValueError, DatasetExistsError, OutputFolderError, LimitViolation) as err:
+        CONSOLE.print(f"[bold red]error:[/bold red] {escape(str(err))}", highlight=False, soft_wrap=True)
+        return EXIT_BAD_INPUT
     except (RobotStoppedError, MotionFailed, RuntimeError, TimeoutError, ConnectionError) as err:
-        CONSOLE.print(f"[bold red]robot error:[/bold red] {err}")
-        return 3
+        CONSOLE.print(f"[bold red]robot error:[/bold red] {escape(str(err))}", highlight=False, soft_wrap=True)
+        return EXIT_FAILURE
+    except OSError as err:  # the disk filled up while writing: nothing was published
+        CONSOLE.print(f"[bold red]error:[/bold red] could not write the capture: {escape(os_error_sentence(err))}",
+                      highlight=False, soft_wrap=True)
+        return EXIT_FAILURE
     finally:
         if camera is not None:
             camera.close()
@@ -93,7 +102,7 @@ def main(config: CaptureCLIConfig) -> int:
 
 
 def entrypoint() -> None:
-    sys.exit(main(tyro.cli(CaptureCLIConfig, description=__doc__)))
+    exit_with(lambda: main(tyro.cli(CaptureCLIConfig, description=__doc__)))
 
 
 if __name__ == "__main__":

@@ -103,16 +103,19 @@ def load_hand_eye(path: Path) -> Float[np.ndarray, "4 4"]:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"hand-eye file {path} does not exist")
-    if path.suffix == ".npy":
-        T = np.load(path)
-    elif path.suffix == ".json":
-        data = json.loads(path.read_text())
-        if isinstance(data, dict):
-            data = data.get("T_flange_camera", data.get("matrix"))
-        T = np.asarray(data, float)
-    else:
-        T = np.loadtxt(path)
-    T = np.asarray(T, float)
+    try:
+        if path.suffix == ".npy":
+            T = np.load(path, allow_pickle=False)
+        elif path.suffix == ".json":
+            data = json.loads(path.read_text())
+            if isinstance(data, dict):
+                data = data.get("T_flange_camera", data.get("matrix"))
+            T = np.asarray(data, float)
+        else:
+            T = np.loadtxt(path)
+        T = np.asarray(T, float)
+    except (ValueError, TypeError, OSError, EOFError) as err:  # JSONDecodeError is a ValueError
+        raise ValueError(f"{path} is not a readable hand-eye calibration ({err})") from None
     if T.shape != (4, 4):
         raise ValueError(f"{path}: a hand-eye calibration is a 4x4 matrix, got shape {T.shape}")
     R = T[:3, :3]

@@ -7,11 +7,13 @@ Planning") is executed: open, move to the pre-grasp, approach, close, lift 10 cm
 (a .ply/.pcd point cloud or an (M, 3) .npy, same frame) adds the scene to the collision checks.
 ``--dry-run`` plans from ``--q-start`` (default: the home configuration), prints every command and
 sends none.
+
+Exit status: 0 when the grasp ran (or would have, in a dry run), 1 when no grasp was feasible or the robot
+failed, 2 on bad input (before anything is sent), 130 when interrupted.
 """
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional, Tuple
@@ -19,8 +21,10 @@ from typing import List, Optional, Tuple
 import numpy as np
 import tyro
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
+from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
 from robot.kinematics import load_grasp_rows
 from robot.motion_planning import GraspPlan, MotionPlannerConfig
 from robot.ur_driver import LimitViolation, MotionFailed, RobotStoppedError, URDriverConfig
@@ -52,11 +56,16 @@ def load_points(path: Path) -> np.ndarray:
     if not path.is_file():
         raise ValueError(f"point cloud {path} does not exist")
     if path.suffix == ".npy":
-        pts = np.load(path)
+        try:
+            pts = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as err:
+            raise ValueError(f"{path} is not a readable .npy array ({err})") from None
     else:
         import open3d as o3d
 
         pts = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+    if np.asarray(pts).dtype.kind not in "fiu":
+        raise ValueError(f"{path}: expected a numeric (M, 3) point cloud, got an array of {np.asarray(pts).dtype}")
     pts = np.asarray(pts, float)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
         raise ValueError(f"{path}: expected a non-empty (M, 3) point cloud, got shape {pts.shape}")
@@ -101,22 +110,22 @@ def main(config: ExecuteCLIConfig) -> int:
             CONSOLE.print(plans_table(plans))
             if index is None:
                 CONSOLE.print(f"[bold red]no feasible grasp[/bold red] among the {len(plans)} tried")
-                return 1
+                return EXIT_FAILURE
             CONSOLE.print(f"executing grasp {index} ({plans[index].branches_tried} IK branch(es) tried)")
             report = driver.execute_grasp_plan(plans[index])
     except (ValueError, LimitViolation) as err:
-        CONSOLE.print(f"[bold red]error:[/bold red] {err}")
-        return 2
+        CONSOLE.print(f"[bold red]error:[/bold red] {escape(str(err))}", highlight=False, soft_wrap=True)
+        return EXIT_BAD_INPUT
     except (RobotStoppedError, MotionFailed, RuntimeError, TimeoutError, ConnectionError) as err:
-        CONSOLE.print(f"[bold red]robot error:[/bold red] {err}")
-        return 3
+        CONSOLE.print(f"[bold red]robot error:[/bold red] {escape(str(err))}", highlight=False, soft_wrap=True)
+        return EXIT_FAILURE
     held = "" if report.holding is None else (" — holding an object" if report.holding else " — [yellow]gripper closed on nothing[/yellow]")
     CONSOLE.print(f"[bold green]done[/bold green]{' (dry run)' if report.dry_run else ''}: {' -> '.join(report.steps)}{held}")
     return 0
 
 
 def entrypoint() -> None:
-    sys.exit(main(tyro.cli(ExecuteCLIConfig, description=__doc__)))
+    exit_with(lambda: main(tyro.cli(ExecuteCLIConfig, description=__doc__)))
 
 
 if __name__ == "__main__":

@@ -97,13 +97,18 @@ class CameraIntrinsics:
     @classmethod
     def from_file(cls, path: Path) -> "CameraIntrinsics":
         """Read intrinsics from a JSON file with either this class's field names or transforms.json keys."""
-        meta = json.loads(Path(path).read_text())
-        if "fl_x" in meta:
-            return cls.from_transforms_dict(meta)
         try:
+            meta = json.loads(Path(path).read_text())
+        except (ValueError, OSError) as err:  # JSONDecodeError is a ValueError
+            raise ValueError(f"{path} is not a readable JSON file ({err})") from None
+        if not isinstance(meta, dict):
+            raise ValueError(f"{path}: not a camera intrinsics file (a JSON object is expected)")
+        try:
+            if "fl_x" in meta:
+                return cls.from_transforms_dict(meta)
             return cls(**meta)
-        except TypeError as err:
-            raise ValueError(f"{path}: not a camera intrinsics file ({err})") from None
+        except (TypeError, KeyError, ValueError) as err:
+            raise ValueError(f"{path}: not a camera intrinsics file ({type(err).__name__}: {err})") from None
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2)

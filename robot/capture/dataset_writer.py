@@ -37,6 +37,16 @@ class DatasetExistsError(FileExistsError):
     pass
 
 
+class OutputFolderError(OSError):
+    """The dataset's folder cannot be written (checked when the writer is entered, before any frame)."""
+
+
+def os_error_sentence(err: OSError) -> str:
+    """``[Errno 28] No space left on device: 'x'`` -> ``x: No space left on device`` (one sentence)."""
+    what = err.filename if err.filename is not None else ""
+    return f"{what}: {err.strerror}" if what and err.strerror else str(err)
+
+
 def frame_name(index: int) -> str:
     return f"frame_{index:05d}"
 
@@ -71,8 +81,12 @@ class NerfstudioDatasetWriter:
     def __enter__(self) -> "NerfstudioDatasetWriter":
         if self.output_dir.exists() and not self.overwrite:
             raise DatasetExistsError(f"{self.output_dir} already exists; pass overwrite to replace it")
-        self.output_dir.parent.mkdir(parents=True, exist_ok=True)
-        self._staging = Path(tempfile.mkdtemp(prefix=f".{self.output_dir.name}.partial-", dir=self.output_dir.parent))
+        try:
+            self.output_dir.parent.mkdir(parents=True, exist_ok=True)
+            self._staging = Path(tempfile.mkdtemp(prefix=f".{self.output_dir.name}.partial-", dir=self.output_dir.parent))
+        except OSError as err:
+            raise OutputFolderError(f"the output folder {self.output_dir.parent} cannot be written "
+                                    f"({err.strerror or err}); pass a writable --output") from None
         (self._staging / "images").mkdir()
         return self
 

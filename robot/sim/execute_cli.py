@@ -8,14 +8,14 @@ paper executes one). The outcome JSON says whether the object was lifted, which 
 fingers held, which grasp ran and why the better-ranked ones were skipped.
 
 Exit status: 0 when a grasp was simulated (lifted or not: see the JSON), 1 when no grasp was
-feasible, 2 on bad input.
+feasible or the outcome could not be written, 2 on bad input (checked before simulating, the output
+folder's writability included), 130 when interrupted.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +24,10 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 import tyro
 from rich.console import Console
+from rich.markup import escape
 
+from robot.capture.dataset_writer import os_error_sentence
+from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
 from robot.kinematics import load_grasp_rows
 from robot.sim.mujoco_execute import GraspExecutionConfig, GraspPose, execute_grasp, pre_check
 from robot.sim.mujoco_scene import build_world, settle
@@ -41,7 +44,8 @@ class SimExecuteConfig:
     grasps: Path
     """(N, 17) graspnetAPI rows, best first (.npy)."""
     output: Optional[Path] = None
-    """Where to write the outcome JSON (default: beside the grasps, <grasps>.outcome.json)."""
+    """Where to write the outcome JSON: a file, or a folder to write <grasps>.outcome.json into (default:
+    beside the grasps)."""
     max_tries: int = 1
     """Simulate up to this many feasible grasps, stopping at the first that lifts."""
     execution: GraspExecutionConfig = field(default_factory=GraspExecutionConfig)
@@ -145,6 +149,32 @@ def run(config: SimExecuteConfig) -> Tuple[Dict[str, Any], int]:
     return record, 0 if attempts else 1
 
 
+def outcome_path(config: SimExecuteConfig) -> Path:
+    """The outcome file: ``--output`` itself, ``--output``/<grasps>.outcome.json for a folder, or beside the grasps."""
+    default_name = config.grasps.with_suffix(".outcome.json").name
+    if config.output is None:
+        return config.grasps.with_suffix(".outcome.json")
+    if config.output.is_dir():
+        return config.output / default_name
+    return config.output
+
+
+def check_writable(path: Path) -> None:
+    """Raise ValueError unless ``path`` can be written: a probe file in its nearest existing folder (checked
+    before simulating; permission bits lie to root, so it writes)."""
+    folder = path.parent
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir():
+        raise ValueError(f"cannot write {path}: {folder} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise ValueError(f"cannot write {path}: the folder {folder} is not writable ({err.strerror or err})") from None
+
+
 def write_json_atomic(path: Path, record: Dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -159,28 +189,35 @@ def write_json_atomic(path: Path, record: Dict[str, Any]) -> None:
 
 
 def main(config: SimExecuteConfig) -> int:
+    output = outcome_path(config)
     try:
+        check_writable(output)
         record, status = run(config)
     except (SceneError, ValueError) as err:
-        CONSOLE.print(f"[bold red]error:[/bold red] {err}")
-        return 2
-    output = config.output or config.grasps.with_suffix(".outcome.json")
-    write_json_atomic(output, record)
+        CONSOLE.print(f"[bold red]error:[/bold red] {escape(str(err))}", highlight=False, soft_wrap=True)
+        return EXIT_BAD_INPUT
+    try:
+        write_json_atomic(output, record)
+    except OSError as err:
+        CONSOLE.print(f"[bold red]error:[/bold red] could not write the outcome: {escape(os_error_sentence(err))}",
+                      highlight=False, soft_wrap=True)
+        return EXIT_FAILURE
     for s in record["skipped"]:
-        CONSOLE.print(f"  skipped grasp {s['index']}: {s['reason']}")
+        CONSOLE.print(f"  skipped grasp {s['index']}: {escape(s['reason'])}", highlight=False)
     for a in record["attempts"]:
         o = a["outcome"]
         mark = "[bold green]lifted[/bold green]" if o["lifted"] else "[bold yellow]not lifted[/bold yellow]"
         parts = ", ".join(f"{t['object_id']}/{t['part']}" for t in o["touched_parts"]) or "nothing"
-        CONSOLE.print(f"  grasp {a['index']}: {mark} — {o['reason']} (touched {parts}; {o['wall_time']:.2f} s)")
+        CONSOLE.print(f"  grasp {a['index']}: {mark} — {escape(o['reason'])} (touched {escape(parts)}; {o['wall_time']:.2f} s)",
+                      highlight=False)
     if status:
         CONSOLE.print("[bold red]no feasible grasp[/bold red]")
-    CONSOLE.print(f"wrote {output}")
-    return status
+    CONSOLE.print(f"wrote {output}", highlight=False)
+    return EXIT_FAILURE if status else 0
 
 
 def entrypoint() -> None:
-    sys.exit(main(tyro.cli(SimExecuteConfig, description=__doc__)))
+    exit_with(lambda: main(tyro.cli(SimExecuteConfig, description=__doc__)))
 
 
 if __name__ == "__main__":
