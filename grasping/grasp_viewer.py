@@ -15,6 +15,7 @@ so tests drive the same code paths headless.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -217,17 +218,19 @@ class GraspViewer:
         self.server.scene.set_up_direction("+z")
         self.server.on_client_connect(self._on_connect)
         gui = self.server.gui
-        self.gui_query = gui.add_text("object; part", initial_value="", hint="e.g. 'mug; handle'; press Run")
+        self.gui_query = gui.add_text("object; part", initial_value="", hint="e.g. 'mug; handle'; press Enter or Run")
         self.gui_run = gui.add_button("Run")
         self.gui_weight = gui.add_slider("semantic weight", min=0.0, max=1.0, step=0.01, initial_value=self.semantic_weight,
                                          hint="s = w semantic + (1 - w) geometric; re-ranks without re-running")
         self.gui_top_k = gui.add_slider("grasps shown", min=1, max=config.max_top_k, step=1, initial_value=self.top_k)
         self.gui_relevancy = gui.add_checkbox("relevancy colours", initial_value=True)
         self.gui_mask = gui.add_checkbox("object mask", initial_value=False)
-        gui.add_markdown(f"scene **{_escape_md(scene.name)}**, {len(self.cloud)} points; features: {_escape_md(scene.feature_source)}")
-        self.gui_status = gui.add_markdown("enter *object; part* and press Run")
-        # Viser text inputs fire on every keystroke, so the query only runs on the button.
+        gui.add_markdown(f"scene **{_escape_md(scene.name)}**, {len(self.cloud)} points; features: {_escape_md(scene.feature_source)}"
+                         + enter_presses_button_mdx(self.gui_query, self.gui_run))
+        self.gui_status = gui.add_markdown(IDLE_STATUS)
+        # Viser text inputs fire on every keystroke, so a query runs on Run, or Enter (which presses Run).
         self.gui_run.on_click(lambda _: self.run_query(self.gui_query.value))
+        self.gui_query.on_update(self._on_query_edited)
         self.gui_weight.on_update(lambda event: self.set_semantic_weight(event.target.value))
         self.gui_top_k.on_update(lambda event: self.set_top_k(event.target.value))
         self.gui_relevancy.on_update(lambda _: self._draw_cloud())
@@ -276,7 +279,7 @@ class GraspViewer:
                 obj, part = parse_query(text)
                 self._set_status(f"running *{_escape_md(text)}* ...")
                 result = run_grasp_query(self.scene, obj, part, replace(self.config.grasp, ranking=self.ranking), cloud=self.cloud,
-                                         progress=lambda stage: self._set_status(f"running *{_escape_md(text)}*: {stage} ..."))
+                                         progress=lambda stage: self._set_status(f"running *{_escape_md(text)}*: {_escape_md(stage.replace('_', ' '))} ..."))
             except (ValueError, ObjectNotFoundError, NoGraspError) as err:
                 summary = QuerySummary(text, False, str(err), seconds=time.perf_counter() - start)
                 with self._state_lock:
@@ -352,6 +355,21 @@ class GraspViewer:
         return QuerySummary(text, True, status, r.object_phrase, r.part_phrase, n, int(r.object_mask.sum()), float(score[0]),
                             sem, geom, seconds)
 
+    def _on_query_edited(self, event: viser.GuiEvent) -> None:
+        """Typing replaces the last query's status with what Enter would run, so the page never shows a
+        result beside a query it is not for (the drawings stay until the next query replaces them)."""
+        if event.client is None or self._query_lock.locked():  # set from code (run_query), or a query is running
+            return
+        text = str(self.gui_query.value)
+        if self.last_summary is not None and text == self.last_summary.query:
+            self._set_status(self._status_markdown(self.last_summary))
+        else:
+            self._set_status(f"press Enter or Run to query *{_escape_md(text)}*" if text.strip() else IDLE_STATUS)
+
+    @staticmethod
+    def _status_markdown(summary: QuerySummary) -> str:
+        return _escape_md(summary.status) if summary.ok else f"**error:** {_escape_md(summary.status)}"
+
     def _refresh_summary(self) -> None:
         """Re-state the last successful query's summary under the current weight and K."""
         if self.result is not None and self.last_summary is not None and self.last_summary.ok:
@@ -424,9 +442,37 @@ class GraspViewer:
         client.camera.look_at = centre
 
 
+IDLE_STATUS = "enter *object; part* and press Enter or Run"
+
+
 def _escape_md(text: str) -> str:
-    """Text shown verbatim in viser's markdown (object phrases may contain ``*`` or ``_``)."""
-    return "".join("\\" + c if c in "\\`*_[]<>#|" else c for c in str(text))
+    """Text shown verbatim in viser's markdown, which is MDX: besides markdown's ``*`` or ``_``, ``{`` starts
+    a JavaScript expression and ``<`` a JSX tag; an unescaped one fails to render, and the page would go on
+    showing the previous status."""
+    return "".join("\\" + c if c in "\\`*_[]<>#|{}~" else c for c in str(text))
+
+
+def enter_presses_button_mdx(text: viser.GuiInputHandle, button: viser.GuiButtonHandle) -> str:
+    """An MDX expression for a viser markdown element that makes Enter in ``text`` press ``button``.
+
+    viser 0.2.7's text input sends keystrokes, not Enter, and its markdown is MDX evaluated in the page, so
+    a ``{...}`` expression can install one keydown listener (once per page). The input is found through
+    its label (``label[for=<text id>]``, in the same row); the click waits 150 ms so that the input's last
+    keystroke, sent through viser's 50 ms message throttle, reaches the server before the button press."""
+    text_id, button_id = json.dumps(text._impl.id), json.dumps(button._impl.id)
+    js = (
+        "(() => { if (typeof document === 'undefined') return null; "
+        f"const key = '__lerftogo_enter_' + {text_id}; if (window[key]) return null; window[key] = true; "
+        "document.addEventListener('keydown', (event) => { "
+        "if (event.key !== 'Enter' || event.isComposing || !event.target || event.target.tagName !== 'INPUT') return; "
+        f"let row = document.querySelector('label[for=\"' + {text_id} + '\"]'); let depth = 0; "
+        "while (row && depth !== 5 && !row.contains(event.target)) { row = row.parentElement; depth += 1; } "
+        "if (!row || depth === 5 || row.querySelectorAll('input').length !== 1) return; "
+        "event.preventDefault(); "
+        f"setTimeout(() => {{ const b = document.getElementById({button_id}); if (b && !b.disabled) b.click(); }}, 150); "
+        "}, true); return null; })()"
+    )
+    return "{" + js + "}"
 
 
 # -- command line -------------------------------------------------------------------------------

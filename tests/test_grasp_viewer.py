@@ -78,6 +78,69 @@ def test_cli_input_errors_exit_2(tmp_path, capsys):
     assert main(GraspViewerCliArgs(load_config=tmp_path / "config.yml"), serve_forever=False) == 2
 
 
+ENTER_HARNESS = r"""
+// A page as viser 0.2.7 lays it out: label -> Text -> Box -> Flex row holding the input; Run found by id.
+const [expr, textId, buttonId] = JSON.parse(process.argv[1]);
+const listeners = []; let clicks = 0;
+function node(tag, parent) {
+  const n = { tagName: tag, parentElement: parent, children: [],
+    contains(x) { for (let m = x; m; m = m.parentElement) if (m === this) return true; return false; },
+    querySelectorAll() { const out = []; const walk = (k) => k.children.forEach((c) => { if (c.tagName === "INPUT") out.push(c); walk(c); }); walk(this); return out; } };
+  if (parent) parent.children.push(n);
+  return n;
+}
+const body = node("BODY", null), row = node("DIV", body), label = node("LABEL", node("P", node("DIV", row)));
+const input = node("INPUT", node("DIV", row)), other = node("INPUT", node("DIV", body));
+globalThis.window = globalThis;
+globalThis.document = { addEventListener: (type, fn, capture) => listeners.push([type, fn, capture]),
+  querySelector: (sel) => (sel === `label[for="${textId}"]` ? label : null),
+  getElementById: (id) => (id === buttonId ? { disabled: false, click: () => { clicks += 1; } } : null) };
+globalThis.setTimeout = (fn, ms) => fn();
+eval(expr); eval(expr);  // the markdown renders again: still one listener
+const press = (key, target) => { let prevented = false;
+  for (const [, fn] of listeners) fn({ key, target, isComposing: false, preventDefault: () => { prevented = true; } });
+  return prevented; };
+const out = { listeners: listeners.length, type: listeners[0] && listeners[0][0] };
+press("a", input); out.afterKey = clicks;
+press("Enter", other); out.afterOtherInput = clicks;
+out.prevented = press("Enter", input); out.afterEnter = clicks;
+console.log(JSON.stringify(out));
+"""
+
+
+def test_enter_in_the_query_box_presses_run():
+    """The MDX expression's script, run by node against a stand-in of viser's page (the page's own MDX
+    renderer is not available here): Enter in the query box clicks Run once; other keys and inputs do not."""
+    import json
+    import shutil
+    import subprocess
+    import types
+
+    from grasping.grasp_viewer import enter_presses_button_mdx
+
+    node = shutil.which("node")
+    assert node, "node (Debian's nodejs) runs the page script in this test"
+    text = types.SimpleNamespace(_impl=types.SimpleNamespace(id="text-7"))
+    button = types.SimpleNamespace(_impl=types.SimpleNamespace(id="button-9"))
+    mdx = enter_presses_button_mdx(text, button)
+    assert mdx.startswith("{") and mdx.endswith("}")  # one MDX expression
+    proc = subprocess.run([node, "-e", ENTER_HARNESS, json.dumps([mdx[1:-1], "text-7", "button-9"])],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout) == {"listeners": 1, "type": "keydown", "afterKey": 0, "afterOtherInput": 0,
+                                       "prevented": True, "afterEnter": 1}
+
+
+def test_status_text_cannot_break_the_markdown():
+    """viser's markdown is MDX: an unescaped ``{`` (a JS expression) or ``<`` (JSX) fails to render, and the
+    page keeps showing the previous status beside the new query."""
+    from grasping.grasp_viewer import _escape_md
+
+    shown = _escape_md("grasp 1: {'width': 0.1} <x> [r, g, b] *a_b* `c` ~d~ #e |f|")
+    unescaped = [c for i, c in enumerate(shown) if c in "{}<>[]*_`~#|" and (i == 0 or shown[i - 1] != "\\")]
+    assert unescaped == [], shown
+
+
 # -- slow: the app served on 127.0.0.1 ----------------------------------------------------------
 def _free_port() -> int:
     with socket.socket() as s:
@@ -241,6 +304,19 @@ def test_top_k_slider_adds_and_removes_meshes(served):
     _wait(lambda: gone <= {m["name"] for m in browser.messages("RemoveSceneNodeMessage")}, 10, "the extra meshes' removal")
     browser.set_gui(app.gui_top_k, app.config.top_k)
     _wait(lambda: len(app.grasp_node_names()) == shown, 10, "K back to its default")
+
+
+@pytest.mark.slow
+def test_typing_replaces_the_last_status(served):
+    """A new query typed into the box replaces the last query's status with what Enter will run (not shown
+    beside it); typing the last query back brings its summary back."""
+    app, browser = served.app, served.browser
+    last = app.last_summary
+    browser.set_gui(app.gui_query, "pink teacup; handle")
+    _wait(lambda: app.gui_status.content == "press Enter or Run to query *pink teacup; handle*", 10, "the status to follow the box")
+    assert last.status not in app.gui_status.content
+    browser.set_gui(app.gui_query, last.query)
+    _wait(lambda: app.gui_status.content == app._status_markdown(last), 10, "the last query's status back")
 
 
 @pytest.mark.slow
