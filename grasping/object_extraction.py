@@ -10,8 +10,9 @@
    DINO, projected on the top-down view's first ``fill_components`` principal components, is close to
    the seed's.
 
-All distances are metres in the world frame. When the phrase is not relevant anywhere (best activation
-below ``min_relevancy``) extraction fails with :class:`ObjectNotFoundError`. Several instances (separate
+All distances are metres in the world frame. When the object is absent (:func:`seed_search`: the best
+activation is below ``min_relevancy``, or another of the scene's objects fits its best point better)
+extraction fails with :class:`ObjectNotFoundError`. Several instances (separate
 foreground regions whose best relevancy is within ``instance_margin`` of the best) can all be returned
 (``all_instances``); by default only the best one is (the paper's stated behaviour).
 """
@@ -19,9 +20,10 @@ foreground regions whose best relevancy is within ``instance_margin`` of the bes
 from __future__ import annotations
 
 import math
+import re
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from jaxtyping import Bool, Float, Int
@@ -33,8 +35,8 @@ from grasping.planner import look_at_opencv
 from grasping.point_cloud import voxel_downsample
 from grasping.scene import GraspScene, PointRelevancy, SceneView, VirtualCamera
 
-__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "extract_objects", "orbit_cameras",
-           "top_down_camera"]
+__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "competing_phrases", "extract_objects",
+           "orbit_cameras", "seed_search", "top_down_camera"]
 
 
 class ObjectNotFoundError(RuntimeError):
@@ -128,6 +130,54 @@ def orbit_cameras(seed: Float[np.ndarray, "3"], config: ObjectExtractionConfig) 
     return cams
 
 
+def _words(phrase: str) -> frozenset:
+    return frozenset(re.findall(r"[a-z0-9]+", phrase.lower()))
+
+
+def competing_phrases(phrase: str, object_names: Sequence[str]) -> List[str]:
+    """The scene's object phrases that compete with ``phrase`` for its seed: all but those that refine it
+    (hold every word of it, e.g. ``"black mug"`` for ``"mug"``, or the phrase itself), which describe the
+    same thing more specifically."""
+    words = _words(phrase)
+    return [n for n in dict.fromkeys(object_names) if n.strip() and not words <= _words(n)]
+
+
+def seed_search(scene: GraspScene, points: Float[np.ndarray, "N 3"], phrase: str,
+                config: ObjectExtractionConfig) -> PointRelevancy:
+    """The phrase's relevancy over the top-down foreground's surface points (the scale search sees them only:
+    the restriction of a masked search over a rendered relevancy image, at a fifth of the cost), or
+    :class:`ObjectNotFoundError` when the object is absent.
+
+    Absent means either of:
+
+    * the best relevancy is below the floor (``min_relevancy``, else the scene's ``relevancy_floor``):
+      the phrase is no closer than the canonical negatives anywhere;
+    * where the scene knows its objects (``object_names()``, simulated scenes), another object's phrase
+      is more relevant than the query at the query's own best point, at the same scale. This is what tells
+      "red teapot" from the pink teacup it lands on: a saturating sentence encoder puts any object phrase
+      far above the generic negatives (0.98 for that pair), but at the teacup "pink teacup" still beats
+      "red teapot", while at a present object its own phrase beats every other object's. The comparison is
+      a difference of the two phrases' scores at one point, so it needs no threshold. Phrases that refine
+      the query (:func:`competing_phrases`) do not compete: "mug" stands for any of the scene's mugs.
+    """
+    search: PointRelevancy = scene.relevancy_at(points, phrase, scales=config.scales)
+    floor = config.min_relevancy if config.min_relevancy is not None else float(getattr(scene, "relevancy_floor", 0.5))
+    if search.activation < floor:
+        raise ObjectNotFoundError(f"nothing in {scene.name!r} is relevant to {phrase!r} (best foreground relevancy "
+                                  f"{search.activation:.2f} < {floor:.2f})")
+    rivals = competing_phrases(phrase, scene.object_names())
+    if rivals:
+        seed = np.asarray(points).reshape(-1, 3)[int(np.argmax(search.relevancy))][None]
+        # one point, one scale: every phrase is read from the same embedding there
+        at_seed = {p: float(scene.relevancy_at(seed, p, scales=(search.scale,)).relevancy[0]) for p in [phrase, *rivals]}
+        best = max(rivals, key=lambda p: at_seed[p])
+        if at_seed[best] > at_seed[phrase]:
+            raise ObjectNotFoundError(
+                f"{phrase!r} is not in {scene.name!r}: at its most relevant point the scene's {best!r} fits better "
+                f"(relevancy {at_seed[best]:.3f} > {at_seed[phrase]:.3f} at the {search.scale * 100:.0f} cm scale)")
+    return search
+
+
 def _instance_seeds(relevancy: np.ndarray, fg: np.ndarray, config: ObjectExtractionConfig) -> List[Tuple[int, float]]:
     """(flat pixel index, relevancy) of the best pixel of each foreground region, best first, within the margin."""
     regions, n = ndimage.label(fg)
@@ -189,15 +239,9 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
     fg, projection = foreground_mask(view.dino, cfg.foreground, valid=view.valid)
     if not fg.any():
         raise ObjectNotFoundError(f"the top-down view of {scene.name!r} has no foreground (nothing stands out from the table)")
-    # The phrase is queried at the surface points of the foreground pixels only: the same restriction as
-    # a masked search over a rendered relevancy image, at a fifth of the cost.
-    search: PointRelevancy = scene.relevancy_at(view.points[fg], phrase, scales=cfg.scales)
+    search = seed_search(scene, view.points[fg], phrase, cfg)
     rel_img = np.zeros(fg.shape)
     rel_img[fg] = search.relevancy
-    floor = cfg.min_relevancy if cfg.min_relevancy is not None else float(getattr(scene, "relevancy_floor", 0.5))
-    if search.activation < floor:
-        raise ObjectNotFoundError(f"nothing in {scene.name!r} is relevant to {phrase!r} (best foreground relevancy "
-                                  f"{search.activation:.2f} < {floor:.2f})")
     t_fg = time.perf_counter() - t0 - t_render
     results = []
     for rank, (pix, value) in enumerate(_instance_seeds(np.where(fg, rel_img, -np.inf), fg, cfg)):

@@ -39,7 +39,7 @@ def _check_image(path: Path, what: str) -> None:
         with Image.open(path) as im:
             im.load()  # decodes the payload: a truncated file fails here, not in the middle of training
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
-        raise DatasetError(f"{path} ({what}) is not a readable image ({err}): it may be truncated; capture it again") from None
+        raise DatasetError(f"{path} ({what}) is not a readable image, probably truncated ({err}): capture it again") from None
 
 
 def _resolve(root: Path, name: Any, what: str) -> Path:

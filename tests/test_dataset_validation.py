@@ -65,7 +65,7 @@ def _depth_not_named(d: Path) -> None:
 @pytest.mark.parametrize("damage, names, message", [
     (_half_written, "transforms.json", "is not valid JSON"),
     (lambda d: (d / "images" / "frame_00001.png").unlink(), "images/frame_00001.png", "does not exist"),
-    (lambda d: _truncate(d / "images" / "frame_00001.png"), "images/frame_00001.png", "it may be truncated"),
+    (lambda d: _truncate(d / "images" / "frame_00001.png"), "images/frame_00001.png", "probably truncated"),
     (lambda d: (d / "images" / "frame_00000.png").write_bytes(b""), "images/frame_00000.png", "is empty (0 bytes)"),
     (lambda d: (d / "depths" / "frame_00001.png").unlink(), "depths/frame_00001.png", "does not exist"),
     (_no_frames, "transforms.json", "has no frames ('frames' is empty)"),

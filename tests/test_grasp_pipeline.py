@@ -264,3 +264,56 @@ def test_grasps_from_a_trained_model(trained_mugs):
     # the handle for an antipodal pair (see the closing note of issue 5).
     handle = np.array([gt.labels.part_names[k] == "handle" for k in labels])
     assert handle.any() and result.part.relevancy[handle].mean() > result.part.relevancy[~handle].mean() + 0.2
+
+
+class _PhraseScene:
+    """Relevancy from fixed per-phrase scores (a stand-in for the oracle's saturating encoder): point i's
+    embedding matches ``scores[phrase][i]``; the relevancy is LERF's against one generic negative at 0."""
+
+    name, relevancy_floor = "stand-in", 0.8
+
+    def __init__(self, scores, names):
+        self.scores, self.names = scores, names
+
+    def object_names(self):
+        return list(self.names)
+
+    def relevancy_at(self, points, phrase, mask=None, scales=None):
+        from grasping.scene import relevancy_scale_search
+
+        idx = np.asarray(points)[:, 0].astype(int)
+        rel = 1 / (1 + np.exp(-10 * np.asarray(self.scores[phrase], float)[idx]))
+        return relevancy_scale_search(rel[:, None], (scales or (0.05,))[:1], mask)
+
+
+def test_absence_compares_the_query_with_the_scenes_other_objects():
+    from grasping.object_extraction import ObjectExtractionConfig, ObjectNotFoundError, competing_phrases, seed_search
+
+    points = np.array([[0.0, 0, 0], [1.0, 0, 0]])  # point 0 on the teacup, point 1 on the black mug
+    scores = {"pink teacup": [0.69, 0.2], "black mug": [0.2, 0.65], "red teapot": [0.37, 0.1], "mug": [0.25, 0.51]}
+    scene = _PhraseScene(scores, ["pink teacup", "black mug"])
+    cfg = ObjectExtractionConfig()
+    # "red teapot" saturates against the generic negatives (0.98 > the 0.8 floor) yet "pink teacup" fits its seed better
+    with pytest.raises(ObjectNotFoundError, match=r"'red teapot' is not in 'stand-in': at its most relevant point the "
+                                                  r"scene's 'pink teacup' fits better"):
+        seed_search(scene, points, "red teapot", cfg)
+    assert seed_search(scene, points, "pink teacup", cfg).activation == pytest.approx(1 / (1 + np.exp(-6.9)))
+    # a phrase the scene's objects refine is not their rival: "mug" finds the black mug
+    assert competing_phrases("mug", ["pink teacup", "black mug", "Black Mug"]) == ["pink teacup"]
+    assert np.argmax(seed_search(scene, points, "mug", cfg).relevancy) == 1
+    # without known objects (a real capture) only the floor decides
+    assert seed_search(_PhraseScene(scores, []), points, "red teapot", cfg).activation > 0.8
+
+
+@pytest.mark.slow
+def test_absent_object_is_refused_although_the_encoder_saturates(gt_scenes):
+    """The issue's case: on Mugs, "red teapot" lands on the pink teacup at 0.98 relevancy; it is refused,
+    while every object of the scene, and "mug" for any of them, is found."""
+    from grasping.object_extraction import ObjectNotFoundError, extract_objects
+
+    scene, _ = gt_scenes["mugs"]
+    with pytest.raises(ObjectNotFoundError, match="'red teapot' is not in 'mugs': at its most relevant point the "
+                                                  "scene's 'pink teacup' fits better"):
+        extract_objects(scene, "red teapot")
+    for name in ["mug", *scene.object_names()]:
+        assert extract_objects(scene, name)[0].seed_relevancy > scene.relevancy_floor, name
