@@ -9,6 +9,7 @@ square patches at the head of the batch for the local depth-ranking loss.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Callable, Dict, List, Literal, Optional, Type, Union
 
@@ -69,7 +70,6 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
     def __init__(self, config: LerfTogoDataManagerConfig, device: Union[torch.device, str] = "cpu",
                  test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0, **kwargs) -> None:
         self.features: Optional[DatasetFeatures] = None
-        self._text_encoder = None
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank, **kwargs)
         if self.language_enabled:
             meta = self.train_dataset.metadata
@@ -85,15 +85,14 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
     def clip_embed_dim(self) -> Optional[int]:
         return self.train_dataset.metadata.get(CLIP_EMBED_DIM)
 
-    @property
+    @cached_property
     def text_encoder(self):
-        """The CLIP extractor (same name and options as the supervising one), built on first use."""
-        if self._text_encoder is None:
-            if self.config.clip_extractor is None:
-                raise RuntimeError("this datamanager has no CLIP extractor")
-            self._text_encoder = make_clip_extractor(self.config.clip_extractor, device=str(self.device),
-                                                     **dict(self.config.feature_options.clip))
-        return self._text_encoder
+        """The CLIP extractor (same name and options as the supervising one), built on first use. A
+        ``cached_property``: nerfstudio's viewer reads every plain property of the pipeline's objects when it
+        starts (it skips cached ones), which would build the extractor, or fail without one."""
+        if self.config.clip_extractor is None:
+            raise RuntimeError("this datamanager has no CLIP extractor")
+        return make_clip_extractor(self.config.clip_extractor, device=str(self.device), **dict(self.config.feature_options.clip))
 
     def encode_text(self, phrases: List[str]) -> Tensor:
         return self.text_encoder.encode_text(list(phrases)).float()

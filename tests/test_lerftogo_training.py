@@ -76,3 +76,50 @@ def test_ns_train_lists_the_methods():
     proc = subprocess.run([str(exe), "lerftogo-cpu", "--help"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "depth-ranking-mult" in proc.stdout and "mono-depth.extractor" in proc.stdout
+
+
+def _listening(port: int) -> set:
+    """Local addresses listening on ``port`` (IPv4, from /proc/net/tcp)."""
+    found = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        host, p = local.split(":")
+        if state == "0A" and int(p, 16) == port:
+            found.add(".".join(str(int(host[i:i + 2], 16)) for i in (6, 4, 2, 0)))
+    return found
+
+
+def test_ns_train_returns_by_itself_with_a_local_viewer(tmp_path: Path):
+    """``ns-train lerftogo-cpu --data DIR`` (the README's command) ends when training ends, and its viewer
+    listens on 127.0.0.1 only while it trains."""
+    import socket
+    import time
+
+    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+
+    capture = tmp_path / "mugs"
+    run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=64, height=36, num_frames=8, seed=0, progress=False))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    exe = Path(sys.executable).with_name("ns-train")
+    cmd = [str(exe), "lerftogo-cpu", "--data", str(capture), "--output-dir", str(tmp_path / "outputs"),
+           "--max-num-iterations", "3", "--viewer.websocket-port", str(port),
+           "--pipeline.datamanager.clip-extractor", "None", "--pipeline.datamanager.dino-extractor", "None"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    seen: set = set()
+    deadline = time.monotonic() + 600
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            seen |= _listening(port)
+            time.sleep(0.2)
+        returned = proc.poll() is not None
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = proc.stdout.read()
+    assert returned, f"ns-train was still running 10 minutes after it started (waiting in its viewer?):\n{out[-2000:]}"
+    assert proc.returncode == 0, out[-3000:]
+    assert seen == {"127.0.0.1"}, seen
+    assert not _listening(port)
+    assert list((tmp_path / "outputs").glob("*/lerftogo-cpu/*/nerfstudio_models/step-*.ckpt"))
