@@ -9,7 +9,7 @@ DINO foreground; then :func:`grasping.object_extraction.seed_search` for
 
 Queries whose object kind is in the scene under another description (e.g. "red teapot" where the scene
 has a "teapot") are neither: they are counted apart. Prints the counts and every wrong decision; writes
-the decisions as JSON with ``--output``. ~5 minutes on 2 cores.
+the decisions as JSON with ``--output``. 636 phrases; 66 minutes measured on 2 cores shared at load ~14.
 
     python -m benchmarks.bench_absence [--suite paper] [--output absence.json]
 """
