@@ -32,7 +32,6 @@ Exit status: 0 when the run finished, 2 on bad input (one sentence, before any w
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Any, Dict
 
@@ -41,6 +40,7 @@ from rich.console import Console
 
 from lerftogo_eval.plan import CONSOLE, BenchConfig, BenchError, plan_run, quiet_dependency_warnings
 from lerftogo_eval.runner import run_bench
+from robot.cli_exit import exit_with
 
 __all__ = ["entrypoint", "main"]
 
@@ -70,7 +70,7 @@ def main(config: BenchConfig, console: Console = CONSOLE) -> int:
 
 def entrypoint() -> None:
     quiet_dependency_warnings()
-    sys.exit(main(tyro.cli(BenchConfig, description=__doc__)))
+    exit_with(lambda: main(tyro.cli(BenchConfig, description=__doc__)))  # Ctrl-C: 130, no traceback
 
 
 if __name__ == "__main__":

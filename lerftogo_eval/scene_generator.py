@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 from pathlib import Path
 from typing import Any, Dict, List, Tuple
 
@@ -28,6 +27,7 @@ import tyro
 from rich.console import Console
 
 from lerftogo_eval.report import write_atomic
+from robot.cli_exit import exit_with
 from robot.sim.objects import build_object, known_kinds, rest_poses
 from robot.sim.scene import Scene, SceneError
 
@@ -156,7 +156,7 @@ def main(cfg: SceneGeneratorConfig, console: Console = CONSOLE) -> int:
 
 
 def entrypoint() -> None:
-    sys.exit(main(tyro.cli(SceneGeneratorConfig, description=__doc__)))
+    exit_with(lambda: main(tyro.cli(SceneGeneratorConfig, description=__doc__)))  # Ctrl-C: 130, no traceback
 
 
 if __name__ == "__main__":
