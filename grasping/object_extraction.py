@@ -51,10 +51,11 @@ class ObjectExtractionConfig:
     """Camera height (m) above the workspace centre for the top-down view: the capture's radius, so the NeRF
     is rendered from a distance it was trained at (from 0.65 m a 600-step model shows the unobserved floor
     around the table and the DINO foreground breaks down)."""
-    top_down_size: Tuple[int, int] = (160, 120)
-    """(width, height) in pixels."""
-    top_down_fov_deg: float = 60.0
-    """Vertical field of view of the top-down camera."""
+    top_down_pixel_size: float = 0.004
+    """Metres per top-down pixel on the table top. The view covers the whole workspace (every object on the table
+    can be found, not only those near its centre), so this sets its resolution."""
+    top_down_margin: float = 0.0
+    """The top-down view reaches this far (m) beyond the workspace's edges."""
     foreground: ForegroundConfig = field(default_factory=lambda: ForegroundConfig(num_components=3))
     fill_components: int = 3
     """Principal components of the top-down DINO the flood fill compares. The paper uses the first only;
@@ -118,9 +119,12 @@ def top_down_camera(scene: GraspScene, config: ObjectExtractionConfig) -> Virtua
     lo, hi = scene.workspace()
     centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, max(lo[2], 0.0)])
     eye = centre + np.array([0.0, 0.0, config.top_down_height])
-    w, h = config.top_down_size
-    # image x along world +x, image y along world -y (a plan view with the robot on the left)
-    return VirtualCamera.from_fov(look_at_opencv(eye, centre, up=(0.0, 1.0, 0.0)), w, h, config.top_down_fov_deg)
+    # image x along world +x, image y along world -y (a plan view with the robot on the left), spanning the
+    # workspace at the table top with square pixels of ``top_down_pixel_size``
+    span = np.asarray(hi[:2], float) - np.asarray(lo[:2], float) + 2 * config.top_down_margin
+    w, h = (int(math.ceil(v / config.top_down_pixel_size)) for v in span)
+    f = config.top_down_height / config.top_down_pixel_size
+    return VirtualCamera(look_at_opencv(eye, centre, up=(0.0, 1.0, 0.0)), w, h, f, f, w / 2.0, h / 2.0)
 
 
 def orbit_cameras(seed: Float[np.ndarray, "3"], config: ObjectExtractionConfig) -> List[VirtualCamera]:

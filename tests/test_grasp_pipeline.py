@@ -253,7 +253,7 @@ def test_grasps_from_a_trained_model(trained_mugs):
     assert scene.feature_source == "oracle-clip + oracle-dino"
     config = GraspQueryConfig()
     config.cloud.max_views = 8
-    config.extraction.top_down_size = (128, 96)
+    config.extraction.top_down_pixel_size = 0.006
     config.extraction.orbit_size = (96, 72)
     result = run_grasp_query(scene, "blue mug", "handle", config)
     gt = GroundTruthSceneConfig().setup(capture)
