@@ -323,8 +323,13 @@ def prepare(carry: Path, quick: bool = False, wheels: bool = True) -> Dict[str, 
 
 
 def size_breakdown(manifest: Dict[str, Any]) -> List[tuple]:
-    """(item, MiB) rows: each wheel, the capture, the phrase table, the total."""
-    rows = [(name, _mib(size)) for name, size in sorted(manifest["files"].items(), key=lambda kv: -kv[1])]
+    """(item, MiB) rows, largest first (wheels by distribution and version), then the total."""
+    rows = []
+    for name, size in sorted(manifest["files"].items(), key=lambda kv: -kv[1]):
+        if name.startswith("wheels/") and name.endswith(".whl"):
+            dist, version = Path(name).name.split("-")[:2]
+            name = f"wheel {dist} {version}"
+        rows.append((name, _mib(size)))
     return rows + [("total", manifest["total_mib"])]
 
 
@@ -341,6 +346,8 @@ class Report:
     budget_s: float
     started: float = field(default_factory=time.perf_counter)
     stages: Dict[str, Dict[str, Any]] = field(default_factory=dict)
+    only: Optional[Sequence[str]] = None
+    """Run only these stages (``environment`` always runs: the others need its set-up)."""
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.started
@@ -351,7 +358,9 @@ class Report:
     def run(self, name: str, fn: Callable[[], Dict[str, Any]], needs: Sequence[str] = (), min_left_s: float = 0.0) -> Optional[Dict[str, Any]]:
         """Run one stage, recording its result, or its failure, or why it was skipped; never raises."""
         blocked = [n for n in needs if self.stages.get(n, {}).get("status") != "ok"]
-        if blocked:
+        if self.only is not None and name not in self.only and name not in ("environment", "install"):
+            self.stages[name] = {"status": "skipped", "reason": "not selected (--stages)"}
+        elif blocked:
             self.stages[name] = {"status": "skipped", "reason": f"needs the {blocked[0]} stage, which did not pass"}
         elif self.left() < min_left_s:
             self.stages[name] = {"status": "skipped", "reason": f"{self.left():.0f} s of the {self.budget_s:.0f} s budget left"}
@@ -515,9 +524,10 @@ def stage_hash_grid(device: str, sizes: Sizes) -> Dict[str, Any]:
             check[where] = (out.detach().cpu(), enc.hash_table.grad.detach().cpu(), pos.grad.detach().cpu())
         errors = {name: _relative_error(a, b) for name, a, b in zip(("output", "table_grad", "position_grad"),
                                                                      check[device], check["cpu"])}
-        theirs_cpu = _grids(n, "cpu", sizes, seed=i)[1]
-        with torch.no_grad():
-            errors["nerfstudio_output"] = _relative_error(theirs(x).cpu(), theirs_cpu(x.cpu()))
+        if i == 0:  # nerfstudio's fallback too (its CPU forward is slow: the smallest grid only)
+            theirs_cpu = _grids(n, "cpu", sizes, seed=i)[1]
+            with torch.no_grad():
+                errors["nerfstudio_output"] = _relative_error(theirs(x).cpu(), theirs_cpu(x.cpu()))
         results.append({"points": n, "ours_ms": round(med["ours"], 3), "nerfstudio_ms": round(med["nerfstudio"], 3),
                         "speedup": round(med["nerfstudio"] / med["ours"], 2), "relative_error_vs_cpu": errors})
         del ours, theirs
@@ -531,11 +541,19 @@ def stage_hash_grid(device: str, sizes: Sizes) -> Dict[str, Any]:
 
 
 def _unpack_capture(carry: Path, work: Path) -> Path:
+    """The carried capture under ``work`` (unpacked once per carry folder: a rerun keeps its feature cache)."""
     target = work / "capture"
-    if not (target / SCENE / "transforms.json").is_file():
+    marker = target / ".carry"
+    manifest = _carry_manifest(carry)
+    stamp = json.dumps([manifest.get("created"), manifest.get("capture")])
+    if not (marker.is_file() and marker.read_text() == stamp and (target / SCENE / "transforms.json").is_file()):
         shutil.rmtree(target, ignore_errors=True)
         with tarfile.open(Path(carry) / "capture.tar.xz") as tar:
-            tar.extractall(target, filter="data") if sys.version_info >= (3, 12) else tar.extractall(target)
+            if sys.version_info >= (3, 12):
+                tar.extractall(target, filter="data")
+            else:
+                tar.extractall(target)
+        marker.write_text(stamp)
     return target / SCENE
 
 
@@ -569,6 +587,10 @@ def stage_feature_cache(capture: Path, work: Path, device: str, sizes: Sizes) ->
             "embed_dim": int(dm.features.embed_dim) if dm.features is not None else None, "cache_stats": stats}
 
 
+def _has_checkpoint(config_path: Path) -> bool:
+    return Path(config_path).is_file() and any((Path(config_path).parent / "nerfstudio_models").glob("step-*.ckpt"))
+
+
 class _BudgetExceeded(Exception):
     pass
 
@@ -587,6 +609,7 @@ def stage_train(capture: Path, work: Path, device: str, sizes: Sizes, budget_s: 
     from nerfstudio.scripts import train as ns_train
     from nerfstudio.utils import writer
 
+    shutil.rmtree(work / "runs", ignore_errors=True)  # nerfstudio would load the newest checkpoint it finds there
     args = ns_train_args(capture, work / "runs", device, sizes)
     config = _trainer_config(args)
     steps_total = int(config.max_num_iterations)
@@ -641,6 +664,9 @@ def stage_train(capture: Path, work: Path, device: str, sizes: Sizes, budget_s: 
         "s_per_step_before_language": per_step(warm, start), "s_per_step_with_language": per_step(start + warm, steps_total),
         "peak_gpu_mib": _peak_gpu_mib(device), "config": str(config_path),
     }
+    features = getattr(state.get("trainer") and state["trainer"].pipeline.datamanager, "features", None)
+    if features is not None:
+        out["feature_cache_stats"] = features.stats  # all hits when the feature_cache stage ran first
     if stopped_at is not None:
         raise StageIncomplete(f"stopped at step {stopped_at} of {steps_total} to keep to the {budget_s:.0f} s training budget "
                               f"(checkpoint saved; later stages use it)", out)
@@ -854,15 +880,22 @@ def stage_install(log: Optional[Path], rc: Optional[int], seconds: Optional[floa
     return {"seconds_pip": seconds, "log_tail": text[-800:]}
 
 
+STAGES = ("install", "environment", "hash_grid", "feature_cache", "train", "eval", "grasp_query", "relevancy_render",
+          "cuda_tests")
+
+
 def run(carry: Path, output: Path, device: str = "cuda", quick: bool = False, work: Optional[Path] = None,
         budget_s: float = 450.0, install_log: Optional[Path] = None, install_rc: Optional[int] = None,
-        install_seconds: Optional[float] = None) -> Dict[str, Any]:
+        install_seconds: Optional[float] = None, only: Optional[Sequence[str]] = None) -> Dict[str, Any]:
     """Every stage in order; the report is in ``output`` whatever fails."""
     sizes = _sizes(quick)
     carry, output = Path(carry).resolve(), Path(output).resolve()
     work = Path(work or tempfile.mkdtemp(prefix="gpu_check_work.")).resolve()
     work.mkdir(parents=True, exist_ok=True)
-    report = Report(output=output, device=device, quick=quick, budget_s=budget_s)
+    unknown = sorted(set(only or ()) - set(STAGES))
+    if unknown:
+        raise ValueError(f"unknown stage(s) {', '.join(unknown)}; choose from {', '.join(STAGES)}")
+    report = Report(output=output, device=device, quick=quick, budget_s=budget_s, only=only)
     state: Dict[str, Any] = {}
     paths: Dict[str, Path] = {}
     if install_rc is not None or install_log is not None:
@@ -885,12 +918,16 @@ def run(carry: Path, output: Path, device: str = "cuda", quick: bool = False, wo
     train_budget = max(30.0, min(sizes.train_budget_s, report.left() - 120.0))
     report.run("train", lambda: stage_train(paths["capture"], work, device, sizes, train_budget, state),
                needs=["environment"], min_left_s=60)
-    if "config_path" in state and report.stages["train"]["status"] != "ok":  # stopped for the budget: go on with it
-        report.stages["train"]["partial_model"] = str(state["config_path"])
-    have_model = ["environment"] if "config_path" in state and (Path(state["config_path"]).parent / "nerfstudio_models").is_dir() \
-        else ["train"]
-    report.run("eval", lambda: stage_eval(paths["capture"], device, state), needs=have_model, min_left_s=20)
-    report.run("grasp_query", lambda: stage_grasp_query(paths["capture"], work, device, quick, state), needs=have_model,
+    trained = work / "runs" / SCENE / "lerftogo" / "gpu-check" / "config.yml"
+    if report.stages["train"].get("reason") == "not selected (--stages)" and _has_checkpoint(trained):
+        state["config_path"] = trained  # a rerun on the same machine: the model an earlier call trained
+        report.stages["train"]["reused_model"] = str(trained)
+    elif "config_path" in state and report.stages["train"]["status"] != "ok" and _has_checkpoint(state["config_path"]):
+        report.stages["train"]["partial_model"] = str(state["config_path"])  # stopped for the budget: go on with it
+    model = [] if "config_path" in state and _has_checkpoint(state["config_path"]) else ["train"]
+    report.run("eval", lambda: stage_eval(paths["capture"], device, state), needs=[] if "trainer" in state else ["train"],
+               min_left_s=20)
+    report.run("grasp_query", lambda: stage_grasp_query(paths["capture"], work, device, quick, state), needs=model,
                min_left_s=30)
     report.run("relevancy_render", lambda: stage_relevancy_render(device, sizes, output, state),
                needs=["grasp_query"] if "scene" not in state else [], min_left_s=10)
@@ -998,6 +1035,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     r.add_argument("--quick", action="store_true")
     r.add_argument("--work", type=Path, default=None, help="scratch folder for the capture and the trained model")
     r.add_argument("--budget-s", type=float, default=450.0, help="stages start only while this much time is left")
+    r.add_argument("--stages", default=None, help="comma-separated subset, e.g. hash_grid,cuda_tests (a quick rerun)")
     r.add_argument("--install-log", type=Path, default=None)
     r.add_argument("--install-rc", type=int, default=None)
     r.add_argument("--install-seconds", type=float, default=None)
@@ -1015,8 +1053,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 0
     if args.device not in ("cuda", "cpu") and not args.device.startswith("cuda:"):
         parser.error(f"--device must be cuda or cpu, not {args.device!r}")
-    data = run(args.carry, args.output, device=args.device, quick=args.quick, work=args.work, budget_s=args.budget_s,
-               install_log=args.install_log, install_rc=args.install_rc, install_seconds=args.install_seconds)
+    only = [x.strip() for x in args.stages.split(",") if x.strip()] if args.stages else None
+    try:
+        data = run(args.carry, args.output, device=args.device, quick=args.quick, work=args.work, budget_s=args.budget_s,
+                   install_log=args.install_log, install_rc=args.install_rc, install_seconds=args.install_seconds, only=only)
+    except ValueError as err:
+        parser.error(str(err))
     print((Path(args.output) / "gpu_check.md").read_text())
     return 0 if data["passed"] else 1
 

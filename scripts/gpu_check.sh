@@ -4,10 +4,12 @@
 #   scripts/gpu_check.sh --prepare [--carry DIR] [--quick] [--no-wheels]
 #       here: build the carry folder (default .gpu_check/, git-ignored, <= 60 MiB): cp312 wheels the
 #       GPU machine lacks, our wheel, a simulated capture, the phrase embeddings. Needs PyPI.
-#   scripts/gpu_check.sh --run OUTDIR [--carry DIR] [--device cuda|cpu] [--quick] [--no-install]
+#   scripts/gpu_check.sh --run OUTDIR [--carry DIR] [--device cuda|cpu] [--quick] [--no-install] [--stages A,B]
 #       there: pip install the carried wheels only (--no-index --no-deps, our Python/torch pins
 #       ignored) into a scratch folder, then every stage; OUTDIR gets gpu_check.json, gpu_check.md,
 #       relevancy.png, install.log, run.log. Stops itself within GPU_CHECK_LIMIT_S (480 s) in all.
+#       The capture, feature cache and trained model stay in GPU_CHECK_WORK (/tmp/gpu_check_work), so
+#       a rerun on the same warm machine with --stages (e.g. grasp_query,relevancy_render) reuses them.
 #   scripts/gpu_check.sh --device cpu --quick [--output DIR]
 #       the CPU rehearsal: --prepare --quick --no-wheels into a scratch folder, then --run in this
 #       environment with tiny sizes (a couple of minutes; tests/test_gpu_check.py runs it).
@@ -17,8 +19,8 @@ set -uo pipefail
 cd "$(dirname "$0")/.." || exit 2
 repo=$PWD
 
-mode=rehearse out="" carry="$repo/.gpu_check" device="" quick=() wheels=() install=1
-usage() { sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; }
+mode=rehearse out="" carry="$repo/.gpu_check" device="" quick=() wheels=() install=1 stages=()
+usage() { sed -n '2,/^set /p' "$0" | grep '^#' | sed 's/^# \{0,1\}//'; }
 while [ $# -gt 0 ]; do
     case "$1" in
         --prepare) mode=prepare ;;
@@ -29,6 +31,7 @@ while [ $# -gt 0 ]; do
         --quick) quick=(--quick) ;;
         --no-wheels) wheels=(--no-wheels) ;;
         --no-install) install=0 ;;
+        --stages) stages=(--stages "${2:?--stages needs a comma-separated list}"); shift ;;
         -h|--help) usage; exit 0 ;;
         *) echo "gpu_check.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
     esac
@@ -70,7 +73,8 @@ run)
     [ "$budget" -lt 60 ] && budget=60
     export PYTHONUNBUFFERED=1 MPLBACKEND=Agg
     timeout -k 10 "$left" "$py" -m benchmarks.gpu_check run --carry "$carry" --output "$out" --device "$device" \
-        --budget-s "$budget" "${quick[@]}" "${extra[@]}" 2>&1 | tee "$out/run.log"
+        --work "${GPU_CHECK_WORK:-/tmp/gpu_check_work}" \
+        --budget-s "$budget" "${quick[@]}" "${stages[@]}" "${extra[@]}" 2>&1 | tee "$out/run.log"
     rc=${PIPESTATUS[0]}
     [ "$rc" = 124 ] && echo "gpu_check.sh: stopped at the ${limit} s limit; $out/gpu_check.json holds the stages that finished" >&2
     exit "$rc"
