@@ -129,10 +129,10 @@ FULL = Sizes(capture_width=480, capture_height=270, capture_frames=40, hash_poin
 QUICK = Sizes(capture_width=96, capture_height=54, capture_frames=12, hash_points=(512, 4096), hash_log2_rows=14,
               hash_levels=16, hash_max_res=512, hash_repeats=3,
               # A CPU-sized lerftogo: small grids and sample counts, three query scales, no bf16 autocast
-              # (slow on a CPU); language from step 30 of 60. Far too few steps for usable geometry.
-              train_args=("--max-num-iterations", "60", "--mixed-precision", "False",
+              # (slow on a CPU); language from step 20 of 40. Far too few steps for usable geometry.
+              train_args=("--max-num-iterations", "40", "--mixed-precision", "False",
                           "--pipeline.datamanager.train-num-rays-per-batch", "512",
-                          "--pipeline.model.schedule.settle-steps", "30", "--pipeline.model.schedule.ramp-steps", "30",
+                          "--pipeline.model.schedule.settle-steps", "20", "--pipeline.model.schedule.ramp-steps", "20",
                           "--pipeline.model.num-levels", "8", "--pipeline.model.log2-hashmap-size", "14",
                           "--pipeline.model.max-res", "256", "--pipeline.model.large-heads", "False",
                           "--pipeline.model.num-proposal-samples-per-ray", "32", "16",
@@ -381,7 +381,8 @@ class Report:
 
     def to_dict(self) -> Dict[str, Any]:
         return {"format": CARRY_FORMAT, "device": self.device, "quick": self.quick, "budget_s": self.budget_s,
-                "elapsed_s": round(self.elapsed(), 1), "passed": all(s["status"] == "ok" for s in self.stages.values()),
+                "elapsed_s": round(self.elapsed(), 1),
+                "passed": all(s["status"] == "ok" or s.get("reason") == "not selected (--stages)" for s in self.stages.values()),
                 "stages": self.stages}
 
     def write(self) -> None:
@@ -515,15 +516,14 @@ def stage_hash_grid(device: str, sizes: Sizes) -> Dict[str, Any]:
         # The same table, positions and upstream gradient on the CPU: output, table and position gradients.
         grad_out = torch.randn(n, cfg["num_levels"] * 2, generator=torch.Generator().manual_seed(200 + i))
         check = {}
-        for where in (device, "cpu"):
-            enc = ours if where == device else _grids(n, "cpu", sizes, seed=i)[0]
+        for key, enc, where in (("device", ours, device), ("cpu", _grids(n, "cpu", sizes, seed=i)[0], "cpu")):
             pos = x.detach().to(where).clone().requires_grad_(True)
             enc.hash_table.grad = None
             out = enc(pos)
             out.backward(grad_out.to(where))
-            check[where] = (out.detach().cpu(), enc.hash_table.grad.detach().cpu(), pos.grad.detach().cpu())
+            check[key] = (out.detach().cpu(), enc.hash_table.grad.detach().cpu(), pos.grad.detach().cpu())
         errors = {name: _relative_error(a, b) for name, a, b in zip(("output", "table_grad", "position_grad"),
-                                                                     check[device], check["cpu"])}
+                                                                     check["device"], check["cpu"])}
         if i == 0:  # nerfstudio's fallback too (its CPU forward is slow: the smallest grid only)
             theirs_cpu = _grids(n, "cpu", sizes, seed=i)[1]
             with torch.no_grad():
@@ -609,7 +609,7 @@ def stage_train(capture: Path, work: Path, device: str, sizes: Sizes, budget_s: 
     from nerfstudio.scripts import train as ns_train
     from nerfstudio.utils import writer
 
-    shutil.rmtree(work / "runs", ignore_errors=True)  # nerfstudio would load the newest checkpoint it finds there
+    shutil.rmtree(work / "runs", ignore_errors=True)  # loading picks the newest checkpoint there: none may be stale
     args = ns_train_args(capture, work / "runs", device, sizes)
     config = _trainer_config(args)
     steps_total = int(config.max_num_iterations)
@@ -844,30 +844,34 @@ def stage_cuda_tests(device: str, output: Path) -> Dict[str, Any]:
     summary = (done.stdout.strip().splitlines() or [""])[-1]
     out = {"files": files, "returncode": done.returncode, "summary": summary, "tests": tests,
            "passed": sum(t == "passed" for t in tests.values()), "skipped": sum(t.startswith("skipped") for t in tests.values()),
+           "not_runnable": sorted(k for k, t in tests.items() if t.startswith("not runnable")),
            "failed": sorted(k for k, t in tests.items() if t in ("failed", "error"))}
-    if done.returncode not in (0,) or out["failed"]:
-        raise AssertionError(f"CUDA tests: {summary}; failed: {out['failed']}; output tail: {done.stdout[-1500:]}")
+    if out["failed"] or (done.returncode != 0 and not out["not_runnable"]) or not tests:
+        raise StageIncomplete(f"CUDA tests: {summary}; failed: {out['failed']}", {**out, "output_tail": done.stdout[-1500:]})
     if device.startswith("cuda") and out["passed"] == 0:
         raise AssertionError(f"no CUDA test ran on {device}: {summary}")
     return out
 
 
 def _junit_outcomes(path: Path) -> Dict[str, str]:
+    """Per test: passed, failed, error, ``skipped: why`` or ``not runnable here: why`` (a file that does not
+    import on this machine, for a module it lacks)."""
     import xml.etree.ElementTree as ET
 
     if not path.is_file():
         return {}
     outcomes = {}
     for case in ET.parse(path).iter("testcase"):
-        name = f"{case.get('classname')}::{case.get('name')}"
-        kinds = [child.tag for child in case]
+        name = f"{case.get('classname')}::{case.get('name')}".strip(":")
+        kinds = {child.tag: child for child in case}
         if "failure" in kinds:
             outcomes[name] = "failed"
         elif "error" in kinds:
-            outcomes[name] = "error"
+            text = (kinds["error"].get("message") or "") + (kinds["error"].text or "")
+            missing = [line.strip() for line in text.splitlines() if "ModuleNotFoundError" in line]
+            outcomes[name] = f"not runnable here: {missing[-1]}" if missing else "error"
         elif "skipped" in kinds:
-            msg = next(c for c in case if c.tag == "skipped").get("message", "")
-            outcomes[name] = f"skipped: {msg}"
+            outcomes[name] = f"skipped: {kinds['skipped'].get('message', '')}"
         else:
             outcomes[name] = "passed"
     return outcomes

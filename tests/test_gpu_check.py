@@ -89,7 +89,7 @@ def test_cpu_rehearsal_passes_every_stage(tmp_path: Path) -> None:
     assert [g["points"] for g in stages["hash_grid"]["grids"]] == list(gpu_check.QUICK.hash_points)
     assert stages["hash_grid"]["worst_relative_error"] <= 1e-4
     train = stages["train"]
-    assert train["steps"] == train["steps_planned"] == 60
+    assert train["steps"] == train["steps_planned"] == 40
     assert train["s_per_step_before_language"] > 0 and train["s_per_step_with_language"] > 0
     assert all(s["misses"] == 0 for s in train["feature_cache_stats"].values())  # the feature_cache stage filled it
     assert math.isfinite(stages["eval"]["psnr"]) and stages["eval"]["eval_views"] >= 1
