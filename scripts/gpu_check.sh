@@ -72,7 +72,9 @@ run)
     budget=$(( left - 45 ))  # stages start only while this much is left; the hard limit below backs it up
     [ "$budget" -lt 60 ] && budget=60
     export PYTHONUNBUFFERED=1 MPLBACKEND=Agg
-    timeout -k 10 "$left" "$py" -m benchmarks.gpu_check run --carry "$carry" --output "$out" --device "$device" \
+    limiter=(timeout -k 10 "$left")
+    command -v timeout >/dev/null || limiter=()  # the stages keep to --budget-s on their own
+    "${limiter[@]}" "$py" -m benchmarks.gpu_check run --carry "$carry" --output "$out" --device "$device" \
         --work "${GPU_CHECK_WORK:-/tmp/gpu_check_work}" \
         --budget-s "$budget" "${quick[@]}" "${stages[@]}" "${extra[@]}" 2>&1 | tee "$out/run.log"
     rc=${PIPESTATUS[0]}
