@@ -718,7 +718,8 @@ def _no_result(err: Exception) -> bool:
     return isinstance(err, (ObjectNotFoundError, NoGraspError)) or (isinstance(err, ValueError) and _EMPTY_WORKSPACE in str(err))
 
 
-def stage_grasp_query(capture: Path, work: Path, device: str, quick: bool, state: Dict[str, Any]) -> Dict[str, Any]:
+def stage_grasp_query(capture: Path, work: Path, device: str, quick: bool, state: Dict[str, Any],
+                      scene: Optional[Any] = None) -> Dict[str, Any]:
     """``blue mug; handle`` on the model loaded from its config.yml; twice when the first (cold) run is short.
 
     With ``--quick`` the model has trained a few dozen CPU steps and has no usable geometry: there the
@@ -731,7 +732,8 @@ def stage_grasp_query(capture: Path, work: Path, device: str, quick: bool, state
 
     _free_trainer(state, device)
     t0 = time.perf_counter()
-    scene = NerfScene(NerfSceneConfig(), Path(state["config_path"]))
+    if scene is None:  # the run's model; tests pass another GraspScene
+        scene = NerfScene(NerfSceneConfig(), Path(state["config_path"]))
     load_s = time.perf_counter() - t0
     state["scene"] = scene
     out: Dict[str, Any] = {"query": f"{OBJECT_QUERY}; {PART_QUERY}", "load_s": round(load_s, 2),
@@ -973,7 +975,7 @@ def render_markdown(data: Dict[str, Any]) -> str:
     hg = stages.get("hash_grid", {})
     if hg.get("status") == "ok":
         lines += ["", f"Hash grid, forward+backward, {hg['levels']} levels x 2^{hg['log2_rows']} rows, res 16..{hg['max_res']}, "
-                      f"median of {hg['repeats']} interleaved repeats (target: >= {TARGETS['hash_speedup']:.0f}x):", "",
+                      f"median of {hg['repeats']} interleaved repeats (GPU target: >= {TARGETS['hash_speedup']:.0f}x):", "",
                   "| points | ours ms | nerfstudio torch ms | speed-up | max rel. error vs CPU |", "| --- | --- | --- | --- | --- |"]
         for g in hg["grids"]:
             lines.append(f"| {g['points']} | {g['ours_ms']:.3f} | {g['nerfstudio_ms']:.3f} | {g['speedup']:.1f}x | "
@@ -999,7 +1001,7 @@ def _stage_summary(name: str, s: Dict[str, Any]) -> str:
     if name == "feature_cache":
         return f"{s['images']} train / {s['eval_images']} eval images, extracted in {s['extract_s']:.1f} s"
     if name == "train":
-        return (f"{s['steps']} steps x {s['rays_per_batch']} rays in {s['wall_s']:.1f} s wall (target <= {TARGETS['train_s']:.0f} s); "
+        return (f"{s['steps']} steps x {s['rays_per_batch']} rays in {s['wall_s']:.1f} s wall (GPU target <= {TARGETS['train_s']:.0f} s); "
                 f"s/step {_fmt(s['s_per_step_before_language'])} before / {_fmt(s['s_per_step_with_language'])} with language "
                 f"(from step {s['language_start_step']}); peak GPU {_fmt(s['peak_gpu_mib'], ' MiB', 4)}")
     if name == "eval":
@@ -1011,7 +1013,7 @@ def _stage_summary(name: str, s: Dict[str, Any]) -> str:
         if s.get("outcome") != "grasps":
             return f"`{s['query']}`: {s.get('outcome')}; model load {s['load_s']:.1f} s".replace("|", "/")
         return (f"`{s['query']}`: {s['num_grasps']} grasps, cold {s['cold_s']:.2f} s, warm {_fmt(s['warm_s'], ' s')} "
-                f"(target <= {TARGETS['query_s']:.0f} s), load {s['load_s']:.1f} s, top semantic {s['top_semantic']:.2f}{verdict}")
+                f"(GPU target <= {TARGETS['query_s']:.0f} s), load {s['load_s']:.1f} s, top semantic {s['top_semantic']:.2f}{verdict}")
     if name == "relevancy_render":
         return (f"{s['size']} `{s['phrase']}` over {s['scales']} scales: {s['render_with_query_s']:.3f} s "
                 f"(without query {s['render_without_query_s']:.3f} s), best scale {s['best_scale_m']:.2f} m")

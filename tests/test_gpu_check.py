@@ -98,3 +98,19 @@ def test_cpu_rehearsal_passes_every_stage(tmp_path: Path) -> None:
     assert stages["cuda_tests"]["failed"] == [] and stages["cuda_tests"]["skipped"] >= 1  # no CUDA here: skipped, not failed
     assert (out / "relevancy.png").is_file()
     assert "all stages passed" in (out / "gpu_check.md").read_text()
+
+
+@pytest.mark.slow
+def test_grasp_stage_reports_a_found_grasp(mugs_capture: Path, tmp_path: Path) -> None:
+    """The grasp stage's report when grasps are found (the full run's case; the CPU rehearsal's tiny model
+    finds none), on the capture's ground-truth scene standing in for a trained model."""
+    from grasping.ground_truth_scene import GroundTruthSceneConfig
+
+    scene = GroundTruthSceneConfig().setup(mugs_capture)
+    out = gpu_check.stage_grasp_query(mugs_capture, tmp_path, "cpu", quick=False, state={}, scene=scene)
+    assert out["outcome"] == "grasps" and out["num_grasps"] >= 1
+    assert out["top_grasp_judged"]["dominant_object"] == "blue_mug"  # judged on the meshes where open3d is installed
+    assert {"scene_cloud_s", "object_extraction_s", "part_query_s", "grasp_planning_s", "ranking_s"} <= set(out["stage_s"])
+    assert (tmp_path / "grasps.npy").is_file()
+    row = gpu_check._stage_summary("grasp_query", {"status": "ok", **out})
+    assert f"{out['num_grasps']} grasps" in row and "blue_mug" in row
