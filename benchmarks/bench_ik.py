@@ -18,7 +18,8 @@ from typing import Callable, List
 import numpy as np
 import ur_analytic_ik
 
-from robot.kinematics import GraspRow, RobotSetup
+from robot.hardware.grasp_row import GraspRow
+from robot.kinematics import RobotSetup
 from robot.motion_planning import MotionPlannerConfig, make_grasp_row
 
 

@@ -726,7 +726,7 @@ def stage_grasp_query(capture: Path, work: Path, device: str, quick: bool, state
     stage passes when the model loads and the query either returns grasps or ends in one of the
     pipeline's own no-result errors (recorded as ``outcome``); the full run needs grasps.
     """
-    from grasping.grasp_array import save_grasps
+    from robot.hardware.grasp_row import save_grasps
     from grasping.grasp_query import run_grasp_query
     from grasping.nerf_scene import NerfScene, NerfSceneConfig
 

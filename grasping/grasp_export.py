@@ -24,7 +24,7 @@ from typing import Any, Dict, Optional
 import numpy as np
 from PIL import Image
 
-from grasping.grasp_array import save_grasps
+from robot.hardware.grasp_row import save_grasps
 from grasping.grasp_query import GraspQueryResult
 
 __all__ = ["ResultWriteError", "check_destination", "relevancy_colors", "write_grasp_result"]

@@ -30,7 +30,7 @@ from rich.console import Console
 from rich.markup import escape
 from typing_extensions import Annotated
 
-from grasping.grasp_array import check_grasps, depths, rotations, translations, widths, with_scores
+from robot.hardware.grasp_row import check_grasps, depths, rotations, translations, widths, with_scores
 from grasping.grasp_query import GraspQueryConfig, GraspQueryResult, NoGraspError, run_grasp_query
 from grasping.object_extraction import ObjectNotFoundError
 from grasping.ranking import RankedGrasps, RankingConfig

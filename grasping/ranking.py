@@ -24,7 +24,7 @@ import numpy as np
 from jaxtyping import Float, Int
 from scipy.spatial import cKDTree
 
-from grasping.grasp_array import DEPTH, SCORE, WIDTH, check_grasps, rotations, translations, with_scores
+from robot.hardware.grasp_row import DEPTH, SCORE, WIDTH, check_grasps, rotations, translations, with_scores
 from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
 
 __all__ = ["RankedGrasps", "RankingConfig", "grasp_volume_median", "points_in_grasp_volumes", "rank_grasps"]

@@ -34,7 +34,9 @@ from robot.capture.blur import BlurFilterConfig, BlurReport
 from robot.capture.camera import CameraIntrinsics
 from robot.capture.dataset_writer import NerfstudioDatasetWriter
 from robot.capture.trajectory import HemisphereTrajectoryConfig
-from robot.kinematics import GraspRow, RobotSetup, rigid_inverse
+from robot.hardware.grasp_row import GraspRow
+from robot.hardware.transforms import rigid_inverse
+from robot.kinematics import RobotSetup
 from robot.motion_planning import MotionPlannerConfig
 from robot.ur_driver import URDriver
 

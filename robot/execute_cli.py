@@ -25,7 +25,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
-from robot.kinematics import load_grasp_rows
+from robot.hardware.grasp_row import load_grasp_rows
 from robot.motion_planning import GraspPlan, MotionPlannerConfig
 from robot.ur_driver import LimitViolation, MotionFailed, RobotStoppedError, URDriverConfig
 
@@ -72,12 +72,6 @@ def load_points(path: Path) -> np.ndarray:
     return pts
 
 
-def load_grasps(path: Path) -> np.ndarray:
-    """Validated by the same checks as every executor's (:func:`robot.kinematics.load_grasp_rows`): a
-    non-orthonormal rotation is refused here before any planning, dry run or not."""
-    return load_grasp_rows(path)
-
-
 def plans_table(plans: List[GraspPlan]) -> Table:
     table = Table(title="grasps tried (best first)")
     for col in ("#", "score", "width", "result"):
@@ -98,7 +92,7 @@ def main(config: ExecuteCLIConfig) -> int:
     if config.q_start is not None:
         driver_cfg.dry_run_q = tuple(config.q_start)
     try:
-        grasps = load_grasps(config.grasps)
+        grasps = load_grasp_rows(config.grasps)
         scene = load_points(config.scene_points) if config.scene_points is not None else None
         obj = load_points(config.object_points) if config.object_points is not None else None
         if not driver_cfg.dry_run and not driver_cfg.robot_ip:

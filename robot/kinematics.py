@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Optional, Tuple
 
 import numpy as np
@@ -38,6 +37,7 @@ from jaxtyping import Float
 
 from robot.hardware.gripper import ParallelGripper
 from robot.hardware.mount import DEFAULT_MOUNT
+from robot.hardware.transforms import rigid_inverse, rot_z, translation
 
 # Standard UR5 DH parameters (Universal Robots' published table), metres / radians.
 UR5_D: Tuple[float, ...] = (0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823)
@@ -73,129 +73,6 @@ def dh_frames(q: Float[np.ndarray, "*batch 6"]) -> Float[np.ndarray, "*batch 7 4
 def fk_flange_base(q: Float[np.ndarray, "*batch 6"]) -> Float[np.ndarray, "*batch 4 4"]:
     """Base -> flange for a batch of joint vectors (our DH; equals ``ur_analytic_ik.ur5.forward_kinematics``)."""
     return dh_frames(q)[..., 6, :, :]
-
-
-def translation(xyz: Tuple[float, float, float] | np.ndarray) -> Float[np.ndarray, "4 4"]:
-    T = np.eye(4)
-    T[:3, 3] = xyz
-    return T
-
-
-def rot_z(angle: float) -> Float[np.ndarray, "4 4"]:
-    c, s = math.cos(angle), math.sin(angle)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    return T
-
-
-def rigid_inverse(T: Float[np.ndarray, "*batch 4 4"]) -> Float[np.ndarray, "*batch 4 4"]:
-    """Inverse of rigid transforms (R^T, -R^T t): exact and far cheaper than a general inverse."""
-    T = np.asarray(T, float)
-    inv = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    inv[..., :3, :3] = Rt
-    inv[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    inv[..., 3, 3] = 1.0
-    return inv
-
-
-def orthonormalize(R: Float[np.ndarray, "3 3"]) -> Float[np.ndarray, "3 3"]:
-    """Nearest rotation (grasp files are float32 and may drift from orthonormal)."""
-    U, _, Vt = np.linalg.svd(np.asarray(R, float))
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        U[:, -1] *= -1
-        R = U @ Vt
-    return R
-
-
-GRASP_ROW_LENGTH = 17
-ROTATION_TOLERANCE = 1e-3
-"""Largest deviation of a grasp row's rotation from an orthonormal, right-handed matrix (``|R^T R - I|``
-and ``|det R - 1|``) that is taken for float round-off (float32 files) and removed; anything larger is
-not a rotation and the row is refused."""
-
-
-@dataclass(frozen=True)
-class GraspRow:
-    """One row of the (N, 17) graspnetAPI layout, parsed and validated.
-
-    :meth:`from_array` is the one validator every executor uses (the MuJoCo executor, the motion planner,
-    ``lerftogo-execute`` and ``lerftogo-sim-execute``): 17 finite values, a rotation within
-    :data:`ROTATION_TOLERANCE` of orthonormal (then orthonormalised), non-negative width, height and depth.
-    """
-
-    score: float
-    width: float
-    height: float
-    depth: float
-    rotation: Float[np.ndarray, "3 3"]
-    """Columns: approach, jaw closing axis, finger height."""
-    center: Float[np.ndarray, "3"]
-    object_id: int
-
-    @classmethod
-    def from_array(cls, row: Float[np.ndarray, "17"]) -> "GraspRow":
-        """Parse one row; ValueError with one sentence saying what is wrong with it."""
-        row = np.asarray(row, dtype=float).reshape(-1)
-        if row.shape != (GRASP_ROW_LENGTH,):
-            raise ValueError(f"a grasp row has 17 values [score, width, height, depth, R(9), t(3), object_id], got {row.size}")
-        if not np.all(np.isfinite(row)):
-            raise ValueError("the grasp row has NaN or infinite values")
-        rot = row[4:13].reshape(3, 3)
-        drift = max(float(np.abs(rot.T @ rot - np.eye(3)).max()), abs(float(np.linalg.det(rot)) - 1.0))
-        if drift > ROTATION_TOLERANCE:
-            raise ValueError(f"the grasp rotation (values 4..12) is not a rotation matrix (off orthonormal by {drift:.3g})")
-        if min(row[1], row[2], row[3]) < 0:
-            raise ValueError("the grasp's width, height and depth (values 1..3) must not be negative")
-        return cls(float(row[0]), float(row[1]), float(row[2]), float(row[3]), orthonormalize(rot), row[13:16].copy(),
-                   int(row[16]))
-
-    @property
-    def approach(self) -> Float[np.ndarray, "3"]:
-        return self.rotation[:, 0]
-
-    @property
-    def pose(self) -> Float[np.ndarray, "4 4"]:
-        """World -> grasp frame."""
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = self.rotation, self.center
-        return T
-
-    def to_array(self) -> Float[np.ndarray, "17"]:
-        return np.concatenate([[self.score, self.width, self.height, self.depth], self.rotation.reshape(-1), self.center,
-                               [self.object_id]])
-
-
-def check_grasp_rows(grasps: np.ndarray, source: str = "grasps") -> Float[np.ndarray, "N 17"]:
-    """A best-first (N, 17) grasp array as float64, every row passed through :meth:`GraspRow.from_array`;
-    ValueError naming ``source`` and the first bad row otherwise. A single (17,) row is one grasp."""
-    g = np.asarray(grasps)
-    if g.dtype.kind not in "fiu":
-        raise ValueError(f"{source} must hold numbers, got an array of {g.dtype}")
-    g = g.astype(np.float64)
-    if g.ndim == 1 and g.size == GRASP_ROW_LENGTH:
-        g = g[None]
-    if g.ndim != 2 or g.shape[1] != GRASP_ROW_LENGTH or len(g) == 0:
-        raise ValueError(f"{source} must hold an (N, {GRASP_ROW_LENGTH}) grasp array, got shape {g.shape}")
-    for i, row in enumerate(g):
-        try:
-            GraspRow.from_array(row)
-        except ValueError as err:
-            raise ValueError(f"{source}: grasp {i}: {err}") from None
-    return g
-
-
-def load_grasp_rows(path: "str | Path") -> Float[np.ndarray, "N 17"]:
-    """The validated grasps of a ``.npy`` file (:func:`check_grasp_rows`); every error names the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"grasp file {path} does not exist" + (" (it is a directory)" if path.is_dir() else ""))
-    try:
-        grasps = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as err:
-        raise ValueError(f"{path} is not a readable .npy array ({err})") from None
-    return check_grasp_rows(grasps, source=str(path))
 
 
 @dataclass

@@ -33,7 +33,9 @@ from jaxtyping import Float
 from scipy.spatial import cKDTree
 
 from robot.hardware.protocol import DEFAULT_PROTOCOL, GraspProtocol
-from robot.kinematics import UR5_A, UR5_D, GraspRow, RobotSetup, rigid_inverse
+from robot.hardware.grasp_row import GraspRow
+from robot.hardware.transforms import rigid_inverse
+from robot.kinematics import UR5_A, UR5_D, RobotSetup
 from robot.workspace import Workspace
 
 

@@ -11,17 +11,17 @@ import pytest
 
 from grasping.flood_fill import FloodFillConfig, flood_fill, flood_fill_instances
 from grasping.foreground import ForegroundConfig, _pca, foreground_mask, otsu_threshold
-from grasping.grasp_array import (
+from robot.hardware.grasp_row import (
     COLUMNS,
     GRASP_ARRAY_LEN,
     load_grasps,
     make_grasps,
-    rotation_about,
     rotations,
     save_grasps,
     transform_grasps,
     translations,
 )
+from robot.hardware.transforms import rotation_about
 from grasping.proposals import make_proposer, proposer_config
 from grasping.proposals.antipodal import AntipodalConfig
 from grasping.proposals.graspnet import GraspNetUnavailableError
@@ -477,7 +477,7 @@ def test_proposals_only_approach_the_way_the_arm_can_come():
 
 def test_proposals_are_clear_for_the_motion_planner_too():
     """The sampler and the arm's planner check the same gripper: a proposal never fails the planner's gripper test."""
-    from robot.kinematics import GraspRow
+    from robot.hardware.grasp_row import GraspRow
     from robot.motion_planning import MotionPlannerConfig
 
     stem = vertical_cylinder_cloud((0.0, 0.0), 0.0045, 0.005, 0.092, caps=False)

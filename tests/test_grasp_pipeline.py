@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from grasping.grasp_array import make_grasps
+from robot.hardware.grasp_row import make_grasps
 from grasping.ranking import grasp_volume_median, points_in_grasp_volumes
 from grasping.scene import VirtualCamera, parse_query, relevancy_scale_search
 from robot.hardware.gripper import DEFAULT_GRIPPER
@@ -187,7 +187,7 @@ def tools_capture(gt_scenes) -> Path:
 
 @pytest.mark.slow
 def test_cli_writes_grasps_clouds_and_provenance(tools_capture: Path, tmp_path: Path):
-    from grasping.grasp_array import load_grasps
+    from robot.hardware.grasp_row import load_grasps
     from grasping.grasp_cli import GraspCliArgs, main
 
     out = tmp_path / "hammer"

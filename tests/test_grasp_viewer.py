@@ -23,7 +23,8 @@ import pytest
 import torch
 from rich.console import Console
 
-from grasping.grasp_array import make_grasps, rotation_about
+from robot.hardware.grasp_row import make_grasps
+from robot.hardware.transforms import rotation_about
 from grasping.grasp_viewer import (CLOUD_NODE, GRASP_NODE_PREFIX, MASK_NODE, GraspViewerCliArgs, GraspViewerConfig,
                                    _colormap, gripper_mesh, load_scene, main, rerank)
 from grasping.ranking import RankedGrasps, RankingConfig

@@ -8,7 +8,8 @@ import pytest
 
 from grasping.proposals.antipodal import AntipodalConfig
 from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
-from robot.kinematics import GraspRow, RobotSetup
+from robot.hardware.grasp_row import GraspRow
+from robot.kinematics import RobotSetup
 from robot.motion_planning import MotionPlannerConfig, make_grasp_row
 from robot.sim.mujoco_scene import build_world
 from robot.sim.scene import load_scene

@@ -6,15 +6,9 @@ import numpy as np
 import pytest
 import ur_analytic_ik
 
-from robot.kinematics import (
-    GraspRow,
-    RobotSetup,
-    angles_equal_mod_2pi,
-    dh_frames,
-    fk_flange_base,
-    rot_z,
-    translation,
-)
+from robot.hardware.grasp_row import GraspRow
+from robot.hardware.transforms import rot_z, translation
+from robot.kinematics import RobotSetup, angles_equal_mod_2pi, dh_frames, fk_flange_base
 from robot.motion_planning import make_grasp_row
 
 

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from robot.kinematics import GraspRow, RobotSetup
+from robot.hardware.grasp_row import GraspRow
+from robot.kinematics import RobotSetup
 from robot.motion_planning import GraspPlanner, MotionPlannerConfig, make_grasp_row, plan_grasp, select_grasp
 
 HOME = np.array(RobotSetup().home_q)

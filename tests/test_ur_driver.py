@@ -340,7 +340,7 @@ def test_execute_cli_dry_run(tmp_path, capsys):
     (lambda r: r.__setitem__(14, np.nan), "NaN"),
 ])
 def test_every_executor_refuses_the_same_bad_grasp(tmp_path, capsys, mangle, message):
-    """One validator (robot.kinematics.GraspRow): lerftogo-execute --dry-run refuses what lerftogo-sim-execute
+    """One validator (robot.hardware.grasp_row.GraspRow): lerftogo-execute --dry-run refuses what lerftogo-sim-execute
     refuses, with the same sentence naming the file and the row, exit 2, and nothing sent or written."""
     from robot.execute_cli import ExecuteCLIConfig, main as execute_main
     from robot.sim.execute_cli import SimExecuteConfig, main as sim_main

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from grasping.grasp_array import make_grasps
+from robot.hardware.grasp_row import make_grasps
 from grasping.grasp_export import ResultWriteError, _write_ply, check_destination, write_grasp_result
 from grasping.grasp_query import GraspQueryResult
 from grasping.ranking import RankedGrasps
@@ -142,7 +142,7 @@ def test_rich_markup_does_not_eat_brackets_in_an_error(tmp_path: Path, capsys):
 
 
 def test_json_and_npy_errors_name_the_file(tmp_path: Path):
-    from grasping.grasp_array import load_grasps
+    from robot.hardware.grasp_row import load_grasps
     from robot.capture.camera import CameraIntrinsics
     from robot.capture_loop import load_hand_eye
     from robot.execute_cli import load_points

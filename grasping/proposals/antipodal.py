@@ -48,7 +48,7 @@ import numpy as np
 from jaxtyping import Bool, Float, Int
 from scipy.spatial import cKDTree
 
-from grasping.grasp_array import empty_grasps, make_grasps
+from robot.hardware.grasp_row import empty_grasps, make_grasps
 from grasping.point_cloud import voxel_downsample
 from grasping.proposals.nms import NMSConfig, nms_indices
 from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper

@@ -15,7 +15,7 @@ from typing import Optional, Tuple
 import numpy as np
 from jaxtyping import Bool, Float
 
-from grasping.grasp_array import check_grasps, empty_grasps, transform_grasps, translations
+from robot.hardware.grasp_row import check_grasps, empty_grasps, transform_grasps, translations
 from grasping.proposals.hemisphere import plan_from_hemisphere
 from grasping.proposals.nms import NMSConfig
 

@@ -14,7 +14,7 @@ from typing import Optional, Protocol, Sequence, runtime_checkable
 import numpy as np
 from jaxtyping import Bool, Float
 
-from grasping.grasp_array import check_grasps, empty_grasps
+from robot.hardware.grasp_row import check_grasps, empty_grasps
 from grasping.proposals.nms import NMSConfig, grasp_nms
 
 __all__ = ["ViewGraspPlanner", "hemisphere_poses", "look_at_opencv", "plan_from_hemisphere"]

@@ -19,7 +19,7 @@ from jaxtyping import Float, Int
 from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
-from grasping.grasp_array import SCORE, rotations, translations
+from robot.hardware.grasp_row import SCORE, rotations, translations
 
 __all__ = ["NMSConfig", "grasp_nms", "nms_indices", "rotation_distance"]
 

@@ -28,7 +28,7 @@ from rich.markup import escape
 
 from robot.capture.dataset_writer import os_error_sentence
 from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
-from robot.kinematics import load_grasp_rows
+from robot.hardware.grasp_row import load_grasp_rows
 from robot.sim.mujoco_execute import GraspExecutionConfig, GraspPose, execute_grasp, pre_check
 from robot.sim.mujoco_scene import build_world, settle
 from robot.sim.scene import Scene, SceneError, load_scene
@@ -58,11 +58,6 @@ class Feasibility:
     index: Optional[int]
     skipped: List[Tuple[int, str]]
     checker: str
-
-
-def load_grasps(path: Path) -> np.ndarray:
-    """The grasp array, validated row by row (one sentence naming the file on the first problem)."""
-    return load_grasp_rows(path)
 
 
 def scene_points(scene: Scene, per_object: int = SCENE_POINTS_PER_OBJECT, seed: int = 0) -> np.ndarray:
@@ -106,7 +101,7 @@ def run(config: SimExecuteConfig) -> Tuple[Dict[str, Any], int]:
     if config.max_tries < 1:
         raise ValueError("--max-tries must be at least 1")
     scene = load_scene(config.scene)
-    grasps = load_grasps(config.grasps)
+    grasps = load_grasp_rows(config.grasps)
     world = None
     attempts: List[Dict[str, Any]] = []
     skipped: List[Dict[str, Any]] = []

@@ -32,7 +32,7 @@ import numpy as np
 
 from robot.hardware.gripper import ParallelGripper
 from robot.hardware.protocol import DEFAULT_PROTOCOL, GraspProtocol
-from robot.kinematics import GRASP_ROW_LENGTH, GraspRow
+from robot.hardware.grasp_row import GRASP_ROW_LENGTH, GraspRow
 from robot.sim.mujoco_scene import MujocoSceneConfig, SimWorld, build_world, settle
 from robot.sim.scene import Scene
 
@@ -74,7 +74,7 @@ class GraspPose:
 
     @staticmethod
     def from_row(row: np.ndarray) -> "GraspPose":
-        """Validated by :meth:`robot.kinematics.GraspRow.from_array`, the validator every executor shares
+        """Validated by :meth:`robot.hardware.grasp_row.GraspRow.from_array`, the validator every executor shares
         (it also removes float round-off from the rotation before it reaches MuJoCo)."""
         g = GraspRow.from_array(row)
         return GraspPose(g.rotation, g.center, g.width, g.depth)

@@ -1,23 +1,24 @@
-"""Grasps as (N, 17) arrays in graspnetAPI's row layout, and their files on disk.
+"""The grasp row the robot accepts: graspnetAPI's (N, 17) layout, parsed, validated, saved and loaded -- the one
+definition every stage (proposals, ranking, viewer, motion planning, executors, benchmark) uses.
 
 One row is ``[score, width, height, depth, R (9, row-major), t (3), object_id]`` (graspnetAPI's
-``Grasp``/``GraspGroup`` arrays), so a ``GraspGroup(array)`` reads our grasps unchanged and every stage
-(ranking, viewer, robot) shares one plain array instead of a class hierarchy.
-
-Gripper frame (graspnetAPI's, metres): rotation columns x = approach (from the palm towards the object),
+``Grasp``/``GraspGroup`` arrays), so a ``GraspGroup(array)`` reads our grasps unchanged and every stage shares
+one plain array instead of a class hierarchy. Rotation columns: x = approach (from the palm towards the object),
 y = jaw closing axis, z = finger height; ``t`` = grasp centre (the midpoint of the contacts), ``width`` the
-opening across the contacts, ``depth`` how far the fingertips reach beyond ``t``. The gripper's own shape
-(pads, palm, what the grasp volume is) is :class:`robot.hardware.gripper.ParallelGripper`'s.
+opening across the contacts, ``depth`` how far the fingertips reach beyond ``t``. The gripper's own shape (pads,
+palm, what the grasp volume is) is :class:`robot.hardware.gripper.ParallelGripper`'s.
 
-Files: ``save_grasps`` writes ``grasps.npy`` and, beside it, ``grasps.json`` (the caller's metadata:
-query, score parts, provenance, plus the layout). Both files are first written completely to temporary
-names in the same folder and only then renamed over the targets, so an error (bad array, metadata that
-is not JSON, a full disk) never leaves a partial file behind, and temporaries are removed.
+:meth:`GraspRow.from_array` / :func:`check_grasp_rows` are the validators of what an executor is handed (finite,
+a rotation, non-negative sizes); :func:`check_grasps` only checks an array's shape and finiteness, for the
+pipeline's own arrays. Files: :func:`save_grasps` writes ``grasps.npy`` and, beside it, ``grasps.json`` (the
+caller's metadata: query, score parts, provenance, plus the layout), both first to temporary names in the same
+folder and only then renamed, so an error never leaves a partial file behind.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 import math
 import os
 import tempfile
@@ -27,8 +28,15 @@ from typing import Any, Dict, Optional, Tuple, Union
 import numpy as np
 from jaxtyping import Float
 
+from robot.hardware.transforms import orthonormalize
+
 __all__ = [
     "COLUMNS",
+    "GRASP_ROW_LENGTH",
+    "GraspRow",
+    "ROTATION_TOLERANCE",
+    "check_grasp_rows",
+    "load_grasp_rows",
     "DEPTH",
     "GRASP_ARRAY_LEN",
     "HEIGHT",
@@ -47,7 +55,6 @@ __all__ = [
     "load_grasps",
     "make_grasps",
     "object_ids",
-    "rotation_about",
     "rotations",
     "save_grasps",
     "scores",
@@ -244,9 +251,90 @@ def load_grasps(path: Union[str, Path]) -> Tuple[GraspArray, Dict[str, Any]]:
     return g, meta
 
 
-def rotation_about(axis: Float[np.ndarray, "3"], angle: float) -> Float[np.ndarray, "3 3"]:
-    """Rodrigues' rotation matrix (a small helper the geometry modules and tests share)."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+GRASP_ROW_LENGTH = GRASP_ARRAY_LEN
+ROTATION_TOLERANCE = 1e-3
+"""Largest deviation of a grasp row's rotation from an orthonormal, right-handed matrix (``|R^T R - I|``
+and ``|det R - 1|``) that is taken for float round-off (float32 files) and removed; anything larger is
+not a rotation and the row is refused."""
+
+
+@dataclass(frozen=True)
+class GraspRow:
+    """One row of the (N, 17) graspnetAPI layout, parsed and validated.
+
+    :meth:`from_array` is the one validator every executor uses (the MuJoCo executor, the motion planner,
+    ``lerftogo-execute`` and ``lerftogo-sim-execute``): 17 finite values, a rotation within
+    :data:`ROTATION_TOLERANCE` of orthonormal (then orthonormalised), non-negative width, height and depth.
+    """
+
+    score: float
+    width: float
+    height: float
+    depth: float
+    rotation: Float[np.ndarray, "3 3"]
+    """Columns: approach, jaw closing axis, finger height."""
+    center: Float[np.ndarray, "3"]
+    object_id: int
+
+    @classmethod
+    def from_array(cls, row: Float[np.ndarray, "17"]) -> "GraspRow":
+        """Parse one row; ValueError with one sentence saying what is wrong with it."""
+        row = np.asarray(row, dtype=float).reshape(-1)
+        if row.shape != (GRASP_ROW_LENGTH,):
+            raise ValueError(f"a grasp row has 17 values [score, width, height, depth, R(9), t(3), object_id], got {row.size}")
+        if not np.all(np.isfinite(row)):
+            raise ValueError("the grasp row has NaN or infinite values")
+        rot = row[4:13].reshape(3, 3)
+        drift = max(float(np.abs(rot.T @ rot - np.eye(3)).max()), abs(float(np.linalg.det(rot)) - 1.0))
+        if drift > ROTATION_TOLERANCE:
+            raise ValueError(f"the grasp rotation (values 4..12) is not a rotation matrix (off orthonormal by {drift:.3g})")
+        if min(row[1], row[2], row[3]) < 0:
+            raise ValueError("the grasp's width, height and depth (values 1..3) must not be negative")
+        return cls(float(row[0]), float(row[1]), float(row[2]), float(row[3]), orthonormalize(rot), row[13:16].copy(),
+                   int(row[16]))
+
+    @property
+    def approach(self) -> Float[np.ndarray, "3"]:
+        return self.rotation[:, 0]
+
+    @property
+    def pose(self) -> Float[np.ndarray, "4 4"]:
+        """World -> grasp frame."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.rotation, self.center
+        return T
+
+    def to_array(self) -> Float[np.ndarray, "17"]:
+        return np.concatenate([[self.score, self.width, self.height, self.depth], self.rotation.reshape(-1), self.center,
+                               [self.object_id]])
+
+
+def check_grasp_rows(grasps: np.ndarray, source: str = "grasps") -> Float[np.ndarray, "N 17"]:
+    """A best-first (N, 17) grasp array as float64, every row passed through :meth:`GraspRow.from_array`;
+    ValueError naming ``source`` and the first bad row otherwise. A single (17,) row is one grasp."""
+    g = np.asarray(grasps)
+    if g.dtype.kind not in "fiu":
+        raise ValueError(f"{source} must hold numbers, got an array of {g.dtype}")
+    g = g.astype(np.float64)
+    if g.ndim == 1 and g.size == GRASP_ROW_LENGTH:
+        g = g[None]
+    if g.ndim != 2 or g.shape[1] != GRASP_ROW_LENGTH or len(g) == 0:
+        raise ValueError(f"{source} must hold an (N, {GRASP_ROW_LENGTH}) grasp array, got shape {g.shape}")
+    for i, row in enumerate(g):
+        try:
+            GraspRow.from_array(row)
+        except ValueError as err:
+            raise ValueError(f"{source}: grasp {i}: {err}") from None
+    return g
+
+
+def load_grasp_rows(path: "str | Path") -> Float[np.ndarray, "N 17"]:
+    """The validated grasps of a ``.npy`` file (:func:`check_grasp_rows`); every error names the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"grasp file {path} does not exist" + (" (it is a directory)" if path.is_dir() else ""))
+    try:
+        grasps = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise ValueError(f"{path} is not a readable .npy array ({err})") from None
+    return check_grasp_rows(grasps, source=str(path))
