@@ -59,10 +59,11 @@ def scene_key(plan: RunPlan, scene: str) -> Dict[str, Any]:
 
 def capture_scene(plan: RunPlan, scene: str, scene_dir: Path, say: Callable[[str], None]) -> Tuple[Path, bool]:
     """The scene's simulated capture, reused when an earlier run made it with the same settings."""
-    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+    from robot.sim.capture import MANIFEST_FORMAT, SimCaptureConfig, run_sim_capture
 
     capture_dir = scene_dir / "capture"
-    settings = {"capture": dataclasses.asdict(plan.config.capture), "scene": plan.suite.scenes[scene].to_dict()}
+    settings = {"capture": dataclasses.asdict(plan.config.capture), "scene": plan.suite.scenes[scene].to_dict(),
+                "manifest": MANIFEST_FORMAT}
     stamp = scene_dir / "capture.json"
     if (capture_dir / "ground_truth" / "manifest.json").is_file() and stamp.is_file() \
             and json.loads(stamp.read_text()) == jsonable(settings):

@@ -108,16 +108,6 @@ class SceneLabels:
         return lut[np.clip(part_map, 0, None)]
 
 
-@functools.lru_cache(maxsize=None)
-def _salience(kind: str, part: str, default: float) -> float:
-    try:
-        from robot.sim.objects import build_object  # simulated data only
-
-        return float(build_object(kind).part(part).salience)
-    except (ImportError, KeyError, ValueError):
-        return default
-
-
 @functools.lru_cache(maxsize=16)
 def _scene_labels(manifest_text: str, default_salience: float) -> SceneLabels:
     manifest = json.loads(manifest_text)
@@ -127,7 +117,7 @@ def _scene_labels(manifest_text: str, default_salience: float) -> SceneLabels:
         inst = instances.get(int(p["instance_id"]), {})
         kind = inst.get("kind", "background")
         role = ROLE_BACKGROUND if kind == "background" else ROLE_TABLE if kind == "table" else ROLE_OBJECT
-        sal = _salience(kind, p["name"], default_salience) if role == ROLE_OBJECT else 1.0
+        sal = float(p.get("salience", default_salience)) if role == ROLE_OBJECT else 1.0
         rows.append((int(p["part_id"]), role, int(p["instance_id"]), p.get("object_id"), inst.get("query"), p["name"], sal))
     if not rows:
         raise ValueError("the ground-truth manifest lists no parts")

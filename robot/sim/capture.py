@@ -34,7 +34,8 @@ from robot.sim.primitives import TriangleMesh
 from robot.sim.renderer import BACKGROUND_ID, TABLE_INSTANCE_ID, TABLE_PART_ID, RenderConfig, SceneRenderer
 from robot.sim.scene import Scene, load_scene
 
-MANIFEST_FORMAT = "lerftogo-sim-capture/1"
+MANIFEST_FORMAT = "lerftogo-sim-capture/2"
+"""/2: every object part carries its ``salience`` (the oracle extractors read it from here, not from the simulator)."""
 
 
 @dataclass
@@ -100,7 +101,7 @@ def build_manifest(scene: Scene, renderer: SceneRenderer) -> Dict[str, Any]:
     parts = [{"part_id": BACKGROUND_ID, "instance_id": BACKGROUND_ID, "object_id": None, "name": "background", "aliases": []}]
     for pid, lab in sorted(renderer.labels.items()):
         parts.append({"part_id": pid, "instance_id": lab.instance_id, "object_id": lab.object_id, "name": lab.part,
-                      "aliases": list(lab.aliases), "color": list(lab.color),
+                      "aliases": list(lab.aliases), "color": list(lab.color), "salience": lab.salience,
                       "mesh": f"meshes/{lab.object_id}/{lab.part.replace(' ', '_')}.ply" if lab.object_id != "table" else "meshes/table.ply"})
     return {"format": MANIFEST_FORMAT, "scene": scene.name, "world_frame": "metres, z up, origin at the table-top centre, robot base towards -x",
             "instances": instances, "parts": parts}

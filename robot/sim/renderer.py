@@ -40,6 +40,8 @@ class PartLabel:
     part: str
     aliases: Tuple[str, ...]
     color: Tuple[float, float, float]
+    salience: float = 1.0
+    """How strongly the part alone looks like its object (:class:`robot.sim.objects.PartSpec`), for the oracle."""
 
 
 @dataclass
@@ -117,7 +119,8 @@ class SceneRenderer:
             for part in model.parts:
                 color = tuple(part.color) if part.color is not None else obj.color
                 mesh = TriangleMesh.concatenate([p.mesh() for p in part.primitives])
-                label = PartLabel(part_id, index + 2, obj.id, obj.kind, obj.query, part.name, tuple(part.aliases), color)
+                label = PartLabel(part_id, index + 2, obj.id, obj.kind, obj.query, part.name, tuple(part.aliases), color,
+                                  float(part.salience))
                 self._add(part_id, mesh, label)
                 part_id += 1
 
