@@ -89,8 +89,8 @@ def resolve_query(args: GraspCliArgs, scene_objects: List[str], console: Console
     if args.query is not None:
         obj, part = parse_query(args.query)
         return obj, part, None
-    from grasping.llm_planner import LLMPlannerConfig
-    from grasping.llm_task_cli import split_objects
+    from grasping.task_planner import LLMPlannerConfig
+    from grasping.task_planner.cli import split_objects
 
     objects = split_objects(args.objects) if args.objects else scene_objects
     if not objects:
@@ -114,7 +114,7 @@ def resolve_query(args: GraspCliArgs, scene_objects: List[str], console: Console
 def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
     from grasping.grasp_export import ResultWriteError, check_destination, write_grasp_result
     from grasping.grasp_query import run_grasp_query
-    from grasping.llm_planner import LLMPlannerError
+    from grasping.task_planner import LLMPlannerError
     from grasping.ranking import RankingConfig
 
     console = console or Console(width=120)

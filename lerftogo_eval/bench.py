@@ -17,7 +17,7 @@ object mask), ``single-scale`` (one CLIP scale, ``--single-scale`` metres, for o
 ConceptFusion-like baseline), ``gt-part`` (the part relevancy replaced by the ground truth: how far geometry
 alone goes). ``llm-part`` runs when an LLM endpoint is given (``--llm-base-url`` or ``OPENAI_BASE_URL``): the
 object and part come from each query's task through the paper's prompt and 7-sample vote
-(:mod:`grasping.llm_planner`). Every judged query gets the first stage at which the expected part was lost
+(:mod:`grasping.task_planner`). Every judged query gets the first stage at which the expected part was lost
 (:mod:`lerftogo_eval.funnel`); ``report.md`` has the funnel per variant and a kind x part table. A random-scene
 suite written by ``lerftogo-sim-scenes`` runs like a shipped one (``--suite DIR/suite.json``).
 

@@ -190,7 +190,7 @@ def make_plan(config: BenchConfig, suite: BenchSuite) -> RunPlan:
         else:
             if not base_url.startswith(("http://", "https://")):
                 raise BenchError(f"--llm-base-url must be an http(s) URL, got {base_url!r}")
-            from grasping.llm_planner import LLMPlannerConfig
+            from grasping.task_planner import LLMPlannerConfig
 
             llm_cfg = LLMPlannerConfig(base_url=base_url)
             if config.llm_model:

@@ -182,7 +182,7 @@ class SceneRunner:
             if self.llm_failed:
                 rec["error"] = f"LLM not asked: {self.llm_failed}"
                 return rec
-            from grasping.llm_planner import LLMEndpointError, NoValidAnswerError, TiedVoteError
+            from grasping.task_planner import LLMEndpointError, NoValidAnswerError, TiedVoteError
 
             say("LLM planning")
             t = time.perf_counter()

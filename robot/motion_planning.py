@@ -136,7 +136,7 @@ class GraspPlan:
 class MotionPlannerConfig:
     """Pre/post-grasp geometry, path resolution and collision margins (metres, radians)."""
 
-    _target: type = field(default_factory=lambda: GraspPlanner)
+    _target: type = field(default_factory=lambda: MotionPlanner)
     robot: RobotSetup = field(default_factory=RobotSetup)
     arm: ArmGeometry = field(default_factory=ArmGeometry)
     protocol: GraspProtocol = field(default_factory=lambda: DEFAULT_PROTOCOL)
@@ -171,12 +171,13 @@ class MotionPlannerConfig:
     """The TCP box the driver enforces; transit, approach and lift are checked against it exactly as the
     driver will check them, so a feasible plan is never refused at execution."""
 
-    def setup(self, scene_points: Optional[Float[np.ndarray, "P 3"]] = None) -> "GraspPlanner":
+    def setup(self, scene_points: Optional[Float[np.ndarray, "P 3"]] = None) -> "MotionPlanner":
         return self._target(self, scene_points)
 
 
-class GraspPlanner:
-    """Plans grasps against one scene; the scene's KD-tree is built once and shared by all grasps."""
+class MotionPlanner:
+    """The arm's motion planning for grasps (not grasp *proposals*: :mod:`grasping.proposals`) against one scene;
+    the scene's KD-tree is built once and shared by all grasps."""
 
     def __init__(self, config: MotionPlannerConfig, scene_points: Optional[Float[np.ndarray, "P 3"]] = None) -> None:
         self.config = config
@@ -458,7 +459,7 @@ class GraspPlanner:
 def plan_grasp(grasp_row: Float[np.ndarray, "17"], q_start: Float[np.ndarray, "6"],
                scene_points: Optional[Float[np.ndarray, "P 3"]] = None, config: Optional[MotionPlannerConfig] = None,
                object_points: Optional[Float[np.ndarray, "Q 3"]] = None) -> GraspPlan:
-    """Plan one grasp (convenience wrapper around :class:`GraspPlanner`)."""
+    """Plan one grasp (convenience wrapper around :class:`MotionPlanner`)."""
     return (config or MotionPlannerConfig()).setup(scene_points).plan_grasp(grasp_row, q_start, object_points)
 
 

@@ -18,7 +18,7 @@ from typing import Any, Deque, Dict, List
 
 import pytest
 
-from grasping.llm_planner import (
+from grasping.task_planner import (
     DEFAULT_BASE_URL,
     DEFAULT_MODEL,
     PROMPT_TEMPLATE,
@@ -34,7 +34,7 @@ from grasping.llm_planner import (
     parse_answer,
     vote,
 )
-from grasping.llm_task_cli import TaskCliArgs, main, split_objects
+from grasping.task_planner.cli import TaskCliArgs, main, split_objects
 
 # The paper sits in the team's shared folder beside the repository (../shared/paper/), wherever it is checked out.
 PAPER = Path(__file__).resolve().parents[1].parent / "shared" / "paper" / "000_ebdcd62ad832b7b6.txt"
@@ -550,7 +550,7 @@ def test_cli_bad_arguments_exit_2(capsys: pytest.CaptureFixture):
 
 
 def test_cli_entrypoint_parses_flags(fake: FakeLLM, capsys: pytest.CaptureFixture):
-    from grasping.llm_task_cli import entrypoint
+    from grasping.task_planner.cli import entrypoint
 
     fake.push("grasp\nSequence: 1. wine 2. cork")
     with pytest.raises(SystemExit) as info:

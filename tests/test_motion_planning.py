@@ -7,7 +7,7 @@ import pytest
 
 from robot.hardware.grasp_row import GraspRow
 from robot.kinematics import RobotSetup
-from robot.motion_planning import GraspPlanner, MotionPlannerConfig, make_grasp_row, plan_grasp, select_grasp
+from robot.motion_planning import MotionPlanner, MotionPlannerConfig, make_grasp_row, plan_grasp, select_grasp
 
 HOME = np.array(RobotSetup().home_q)
 # Robot-side start for the wall scenes: TCP 35 cm up, pointing down, 25 cm in front of the base.
@@ -170,7 +170,7 @@ def test_select_grasp_validates_shape_and_planner_reuses_the_scene():
     with pytest.raises(ValueError, match="17"):
         select_grasp(np.zeros((3, 16)), HOME)
     planner = MotionPlannerConfig().setup(wall_points())
-    assert isinstance(planner, GraspPlanner) and planner.tree is not None
+    assert isinstance(planner, MotionPlanner) and planner.tree is not None
     # Table points (within the band above the table) are dropped: the plane handles the table.
     planner = MotionPlannerConfig().setup(box_points([-0.3, -0.3, 0.0], [0.3, 0.3, 0.005], spacing=0.02))
     assert planner.tree is None

@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from grasping.llm_planner import (
+from grasping.task_planner import (
     LLMPlannerConfig,
     LLMPlannerError,
     TaskPlan,
