@@ -26,6 +26,7 @@ from PIL import Image
 
 from robot.hardware.grasp_row import save_grasps
 from grasping.grasp_query import GraspQueryResult
+from robot.files import check_writable
 
 __all__ = ["ResultWriteError", "check_destination", "relevancy_colors", "write_grasp_result"]
 
@@ -40,15 +41,10 @@ def check_destination(output: Path, overwrite: bool = False) -> None:
     output = Path(output)
     if output.exists() and not overwrite and (not output.is_dir() or any(output.iterdir())):
         raise FileExistsError(f"{output} exists and is not empty; pass --overwrite to replace it")
-    folder = output.parent
-    while not folder.exists():
-        folder = folder.parent
     try:
-        fd, probe = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".probe", dir=folder)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as err:
-        raise PermissionError(f"cannot write {output}: the folder {folder} is not writable ({err.strerror or err})") from None
+        check_writable(output)
+    except ValueError as err:
+        raise PermissionError(str(err)) from None
 
 
 def relevancy_colors(values: np.ndarray) -> np.ndarray:

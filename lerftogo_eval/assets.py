@@ -14,7 +14,7 @@ from typing import Any, Callable, Dict, Optional, Tuple
 import numpy as np
 
 from lerftogo_eval.plan import RunPlan
-from lerftogo_eval.report import write_atomic
+from robot.files import write_atomic
 
 __all__ = ["RESULT_FORMAT", "capture_scene", "feature_extractors", "jsonable", "load_or_build_scene_cloud", "scene_key",
            "train_scene", "write_json"]

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import platform
-import tempfile
 from collections import Counter
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Optional
@@ -27,7 +26,7 @@ from typing import Any, Dict, Iterable, List, Optional
 from lerftogo_eval.funnel import FUNNEL_STAGES
 from lerftogo_eval.plan import RunPlan, versions
 
-__all__ = ["PAPER", "VARIANTS", "build_report", "markdown", "summarize", "write_atomic", "write_report"]
+__all__ = ["PAPER", "VARIANTS", "build_report", "markdown", "summarize", "write_report"]
 
 VARIANTS: Dict[str, str] = {
     "lerftogo": "LERF-TOGO, human-provided part",
@@ -49,20 +48,6 @@ PAPER: Dict[str, Dict[str, float]] = {
 
 METRICS = ("correct_object", "correct_part", "lifted")
 METRIC_NAMES = {"correct_object": "Correct object", "correct_part": "Correct part", "lifted": "Successfully lifted"}
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write to a temporary file beside ``path``, then rename: readers never see half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _stats(records: List[Dict[str, Any]]) -> Dict[str, Any]:
@@ -268,4 +253,6 @@ def write_report(plan: RunPlan, report: Dict[str, Any]) -> None:
     from lerftogo_eval.assets import write_json
 
     write_json(plan.config.output / "report.json", report)
+    from robot.files import write_atomic
+
     write_atomic(plan.config.output / "report.md", markdown(report).encode())

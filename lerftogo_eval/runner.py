@@ -99,13 +99,14 @@ class SceneRunner:
         self.world = build_world(self.sim_scene, self.execution.physics)
         settle(self.world, self.execution.settle_time)
         if plan.config.feasibility_points == "meshes":
-            from robot.sim.execute_cli import scene_points
+            from robot.sim.scene import scene_surface_points
 
-            obstacles = scene_points(self.sim_scene)
+            obstacles = scene_surface_points(self.sim_scene)
         else:
             obstacles = self.cloud.points
         self.motion = MotionPlannerConfig().setup(obstacles)
         self.q_start = np.asarray(RobotSetup().home_q, dtype=float)
+        self.executor = _TimedSimExecutor(self.sim_scene, self.execution, self.world)
         self.timings["sim_setup_s"] = time.perf_counter() - t
         self.panels: List[Any] = []
         self.llm_failed: Optional[str] = None
@@ -113,31 +114,17 @@ class SceneRunner:
 
     # -- selection and execution --------------------------------------------------------------
     def _select_and_execute(self, grasps: np.ndarray, object_points: Optional[np.ndarray], timings: Dict[str, float]):
-        """Best feasible grasp (motion planner, then the simulator's own table check), its outcome, and why each grasp
-        tried before it was refused (by index)."""
-        from robot.sim.mujoco_execute import execute_grasp
+        """The shared execution path (:func:`robot.grasp_execution.select_and_execute`, one attempt: the paper
+        executes one grasp): the best feasible grasp, its outcome, and why each grasp tried before it was refused."""
+        from robot.grasp_execution import select_and_execute
 
-        tried: Dict[int, str] = {}
-        start = 0
-        timings["motion_planning_s"] = timings["execution_s"] = 0.0
-        while start < len(grasps):
-            t = time.perf_counter()
-            idx, plans = self.motion.select_grasp(grasps[start:], self.q_start, object_points=object_points)
-            timings["motion_planning_s"] += time.perf_counter() - t
-            for k, p in enumerate(plans):
-                if not p.feasible:
-                    tried[start + k] = p.reason
-            if idx is None:
-                break
-            idx += start
-            t = time.perf_counter()
-            outcome = execute_grasp(self.sim_scene, grasps[idx], self.execution, world=self.world)
-            timings["execution_s"] += time.perf_counter() - t
-            if not outcome.rejected:
-                return idx, outcome, tried
-            tried[idx] = outcome.reason
-            start = idx + 1
-        return None, None, tried
+        t = time.perf_counter()
+        done = select_and_execute(grasps, self.motion, self.q_start, self.executor, object_points=object_points)
+        total = time.perf_counter() - t
+        timings["execution_s"] = self.executor.seconds
+        timings["motion_planning_s"] = total - self.executor.seconds
+        self.executor.seconds = 0.0
+        return done.executed_index, done.outcome, dict(done.refused)
 
     def _feasible(self, grasps: np.ndarray, object_points: Optional[np.ndarray]) -> Callable[[List[int]], List[Tuple[bool, str]]]:
         """For the funnel: whether the arm could execute given ranked grasps (planner, then the simulator's check)."""
@@ -301,6 +288,26 @@ class SceneRunner:
         rec["funnel"] = failure_stage(self.gt, ev, None, self.funnel, self.plan.config.judging).to_dict()
 
 
+class _TimedSimExecutor:
+    """The simulator's executor on the scene's settled world, adding up its seconds for the record's timings."""
+
+    def __init__(self, scene: Any, config: Any, world: Any) -> None:
+        from robot.sim.execute_cli import SimGraspExecutor
+
+        self.inner = SimGraspExecutor(scene, config)
+        self.inner.world = world
+        self.seconds = 0.0
+
+    def refuse(self, grasp: np.ndarray) -> Optional[str]:
+        return self.inner.refuse(grasp)
+
+    def execute(self, grasp: np.ndarray, plan: Any) -> Any:
+        t = time.perf_counter()
+        out = self.inner.execute(grasp, plan)
+        self.seconds += time.perf_counter() - t
+        return out
+
+
 def _stage_say(progress: Optional[Progress], task: Any, prefix: str) -> Callable[[str], None]:
     def say(stage: str) -> None:
         if progress is not None:
@@ -354,7 +361,7 @@ def run_scene(plan: RunPlan, scene: str, progress: Optional[Progress] = None, co
     if runner.panels:
         t = time.perf_counter()
         title = f"{scene} | field {c.field}: {runner.feature_source} | {VARIANTS[MAIN_VARIANT]}"
-        from lerftogo_eval.report import write_atomic
+        from robot.files import write_atomic
 
         write_atomic(c.output / "figures" / f"{scene}.png", png_bytes(scene_figure(runner.panels, title)))
         figure = f"figures/{scene}.png"

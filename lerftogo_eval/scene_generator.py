@@ -26,7 +26,7 @@ import numpy as np
 import tyro
 from rich.console import Console
 
-from lerftogo_eval.report import write_atomic
+from robot.files import write_atomic
 from robot.cli_exit import exit_with
 from robot.sim.objects import build_object, known_kinds, rest_poses
 from robot.sim.scene import Scene, SceneError

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, List
 
 from PIL import Image, UnidentifiedImageError
 
 from lerftogo_method.feature_cache import CACHE_DIR_NAME
+from lerftogo_method.files import probe_writable
 
 __all__ = ["DatasetError", "validate_dataset"]
 
@@ -53,10 +52,7 @@ def _check_cache_writable(root: Path) -> None:
     """Training writes its depth and feature cache beside the images; try it (permissions lie to root)."""
     cache = root / CACHE_DIR_NAME
     try:
-        cache.mkdir(exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=cache)
-        os.close(fd)
-        os.unlink(probe)
+        probe_writable(cache)
     except OSError as err:
         raise DatasetError(f"{cache} cannot be written ({err.strerror or err}): training caches its depth prior and "
                            f"features beside the dataset; make {root} writable or train on a writable copy") from None

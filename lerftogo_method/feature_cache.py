@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional
 
 import numpy as np
+from lerftogo_method.files import write_atomic
 
 CACHE_DIR_NAME = ".lerftogo_cache"
 _KEY_FIELD = "__cache_key__"
@@ -72,12 +71,4 @@ class FeatureCache:
         return arrays
 
     def put(self, key: str, arrays: Mapping[str, np.ndarray]) -> None:
-        self.directory.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{key[:12]}.", suffix=".npz.tmp", dir=self.directory)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **{_KEY_FIELD: np.array(key)}, **arrays)
-            os.replace(tmp, self._path(key))
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(self._path(key), lambda f: np.savez(f, **{_KEY_FIELD: np.array(key)}, **arrays))

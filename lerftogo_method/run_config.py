@@ -14,15 +14,14 @@ with the final settings) therefore
 
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 from nerfstudio.engine.trainer import TrainerConfig
 
 from lerftogo_method.dataset_validation import DatasetError, validate_dataset
+from lerftogo_method.files import probe_writable
 
 __all__ = ["LerfTogoTrainerConfig", "OutputFolderError", "prepare_run"]
 
@@ -34,10 +33,7 @@ class OutputFolderError(OSError):
 def _check_writable(folder: Path) -> None:
     """Create ``folder`` if needed and write a probe file in it (permission bits lie to root)."""
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=folder)
-        os.close(fd)
-        os.unlink(probe)
+        probe_writable(folder)
     except OSError as err:
         raise OutputFolderError(f"the output folder {folder} cannot be written ({err.strerror or err}); "
                                 f"pass a writable --output-dir") from None

@@ -21,7 +21,8 @@ from rich.console import Console
 from rich.markup import escape
 
 from robot.capture.camera import CameraIntrinsics
-from robot.capture.dataset_writer import DatasetExistsError, OutputFolderError, os_error_sentence
+from robot.capture.dataset_writer import DatasetExistsError, OutputFolderError
+from robot.files import os_error_sentence
 from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
 from robot.capture_loop import CaptureLoopConfig, OpenCVCamera, load_hand_eye, nominal_hand_eye
 from robot.ur_driver import LimitViolation, MotionFailed, RobotStoppedError, URDriverConfig

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import tyro
@@ -25,6 +25,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
+from robot.grasp_execution import select_and_execute
 from robot.hardware.grasp_row import load_grasp_rows
 from robot.motion_planning import GraspPlan, MotionPlannerConfig
 from robot.ur_driver import LimitViolation, MotionFailed, RobotStoppedError, URDriverConfig
@@ -72,14 +73,27 @@ def load_points(path: Path) -> np.ndarray:
     return pts
 
 
-def plans_table(plans: List[GraspPlan]) -> Table:
-    table = Table(title="grasps tried (best first)")
+class _DriverExecutor:
+    """The real robot's executor of :func:`robot.grasp_execution.select_and_execute`: the driver runs the plan
+    (its limits and protective stops checked before anything is sent)."""
+
+    def __init__(self, driver: Any) -> None:
+        self.driver = driver
+
+    def refuse(self, grasp: np.ndarray) -> Optional[str]:
+        return None
+
+    def execute(self, grasp: np.ndarray, plan: GraspPlan) -> Any:
+        return self.driver.execute_grasp_plan(plan)
+
+
+def refusals_table(grasps: np.ndarray, refused: Dict[int, str], executed: Optional[int]) -> Table:
+    table = Table(title="grasps tried (best first)", expand=False)
     for col in ("#", "score", "width", "result"):
         table.add_column(col)
-    for i, p in enumerate(plans):
-        assert p.grasp is not None
-        verdict = "[green]feasible[/green]" + (" (wrist flipped)" if p.flipped else "") if p.feasible else p.reason
-        table.add_row(str(i), f"{p.grasp.score:.3f}", f"{p.grasp.width * 1000:.0f} mm", verdict)
+    for i in sorted(set(refused) | ({executed} if executed is not None else set())):
+        verdict = "[green]feasible: executing[/green]" if i == executed else escape(refused[i])
+        table.add_row(str(i), f"{grasps[i, 0]:.3f}", f"{grasps[i, 1] * 1000:.0f} mm", verdict)
     return table
 
 
@@ -100,13 +114,17 @@ def main(config: ExecuteCLIConfig) -> int:
         with driver_cfg.setup() as driver:
             q_start = driver.current_q()
             planner = config.planner.setup(scene)
-            index, plans = planner.select_grasp(grasps, q_start, object_points=obj, max_tries=config.max_tries)
-            CONSOLE.print(plans_table(plans))
-            if index is None:
-                CONSOLE.print(f"[bold red]no feasible grasp[/bold red] among the {len(plans)} tried")
+            def announce(index: int, refused: Dict[int, str]) -> None:
+                CONSOLE.print(refusals_table(grasps, refused, index))
+                CONSOLE.print(f"executing grasp {index}")
+
+            done = select_and_execute(grasps, planner, q_start, _DriverExecutor(driver), object_points=obj,
+                                      max_tries=config.max_tries, announce=announce)
+            if done.executed_index is None:
+                CONSOLE.print(refusals_table(grasps, done.refused, None))
+                CONSOLE.print(f"[bold red]no feasible grasp[/bold red] among the {len(done.refused)} tried")
                 return EXIT_FAILURE
-            CONSOLE.print(f"executing grasp {index} ({plans[index].branches_tried} IK branch(es) tried)")
-            report = driver.execute_grasp_plan(plans[index])
+            report = done.outcome
     except (ValueError, LimitViolation) as err:
         CONSOLE.print(f"[bold red]error:[/bold red] {escape(str(err))}", highlight=False, soft_wrap=True)
         return EXIT_BAD_INPUT

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robot.sim.execute_cli import SimExecuteConfig, first_feasible, main
+from robot.sim.execute_cli import SimExecuteConfig, main
 from robot.sim.mujoco_execute import GraspExecutionConfig, GraspPose, execute_grasp
 from robot.sim.mujoco_scene import build_world, settle
 from robot.sim.scene import load_scene, shipped_scene_names
@@ -158,21 +158,20 @@ def _write_grasps(tmp_path: Path, poses) -> Path:
     return path
 
 
-def test_cli_without_planner_uses_the_table_check(tmp_path, mugs, monkeypatch, capsys):
-    """While robot.motion_planning is missing, only the table pre-check filters; --max-tries 2 runs
-    the air grasp, skips the table grasp and then lifts the mug."""
-    monkeypatch.setitem(sys.modules, "robot.motion_planning", None)  # makes the import fail
-    grasps = _write_grasps(tmp_path, [air_grasp(), table_grasp(), mug_handle_grasp(mugs)])
+def test_cli_tries_the_next_grasp_until_one_lifts(tmp_path, mugs, capsys):
+    """--max-tries 2: the air grasp is executed (nothing held), the grasp through the table is refused, the handle
+    grasp lifts the mug -- through the one execution path the benchmark and lerftogo-execute share."""
+    reachable_air = GraspPose(TOP_DOWN, np.array([0.0, -0.3, 0.12]), 0.03, 0.02)  # nothing there, within reach
+    grasps = _write_grasps(tmp_path, [reachable_air, table_grasp(), mug_handle_grasp(mugs)])
     out = tmp_path / "outcome.json"
     assert main(SimExecuteConfig(scene="mugs", grasps=grasps, output=out, max_tries=2)) == 0
     record = json.loads(out.read_text())
-    assert "table pre-check only" in record["feasibility"]
-    assert "table pre-check only" in capsys.readouterr().out
+    assert "motion planner" in record["feasibility"] and "motion planner" in capsys.readouterr().out
     assert [a["index"] for a in record["attempts"]] == [0, 2]
+    assert not record["attempts"][0]["outcome"]["lifted"]
     assert [s["index"] for s in record["skipped"]] == [1] and "table" in record["skipped"][0]["reason"]
     assert record["executed_index"] == 2 and record["lifted"]
     assert (record["object_id"], record["part"]) == (MUG, "handle")
-    assert first_feasible(np.load(grasps)[1:], mugs).index == 1  # index into the array it was given
 
 
 def test_cli_with_the_motion_planner(tmp_path, mugs):

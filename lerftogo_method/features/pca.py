@@ -9,8 +9,6 @@ proportion to their size) so that every view lands in the same 128-d space.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Sequence, Union
@@ -18,6 +16,7 @@ from typing import Dict, Sequence, Union
 import numpy as np
 import torch
 from jaxtyping import Float
+from lerftogo_method.files import write_atomic
 
 
 @dataclass
@@ -61,16 +60,7 @@ class PCAProjection:
 
     def save(self, path: Path) -> None:
         """One ``.npz``, written atomically."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz.tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **self.to_arrays())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(path, lambda f: np.savez(f, **self.to_arrays()))
 
     @classmethod
     def load(cls, path: Path) -> "PCAProjection":

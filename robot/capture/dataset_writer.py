@@ -28,6 +28,7 @@ from PIL import Image
 
 from robot.capture.camera import CameraIntrinsics
 from robot.capture.trajectory import opencv_to_opengl
+from robot.files import os_error_sentence
 
 DEPTH_UNIT_SCALE = 1e-3
 """Metres per unit of the 16-bit depth PNGs (nerfstudio's default ``depth_unit_scale_factor``)."""
@@ -39,12 +40,6 @@ class DatasetExistsError(FileExistsError):
 
 class OutputFolderError(OSError):
     """The dataset's folder cannot be written (checked when the writer is entered, before any frame)."""
-
-
-def os_error_sentence(err: OSError) -> str:
-    """``[Errno 28] No space left on device: 'x'`` -> ``x: No space left on device`` (one sentence)."""
-    what = err.filename if err.filename is not None else ""
-    return f"{what}: {err.strerror}" if what and err.strerror else str(err)
 
 
 def frame_name(index: int) -> str:

@@ -10,7 +10,8 @@ import tyro
 from rich.console import Console
 from rich.markup import escape
 
-from robot.capture.dataset_writer import DatasetExistsError, OutputFolderError, os_error_sentence
+from robot.capture.dataset_writer import DatasetExistsError, OutputFolderError
+from robot.files import os_error_sentence
 from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
 from robot.sim.capture import SimCaptureConfig, run_sim_capture
 from robot.sim.scene import SceneError

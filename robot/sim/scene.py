@@ -321,3 +321,8 @@ def load_scene(name_or_path: Union[str, Path]) -> Scene:
     return Scene.from_dict(data, source=str(path))
 
 
+def scene_surface_points(scene: Scene, per_object: int = 1500, seed: int = 0) -> np.ndarray:
+    """World-frame surface samples of every object (area-weighted, seeded): a clean stand-in for a perceived point
+    cloud, for the motion planner when a scene is executed without one."""
+    rng = np.random.default_rng(seed)
+    return np.concatenate([m.mesh(16).area_weighted_samples(per_object, rng) for m in scene.models.values()])
