@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -79,13 +79,18 @@ class ObjectExtractionConfig:
     orbit_radius: float = 0.32
     orbit_size: Tuple[int, int] = (128, 96)
     orbit_fov_deg: float = 55.0
-    object_crop_radius: float = 0.18
-    """Only orbit points within this distance (m) of the seed are kept for the fill."""
+    object_crop_radius: float = 0.25
+    """Only orbit points within this distance (m) of the seed are kept for the fill: enough for a 30 cm object seeded
+    near one end and what hangs off it (a power strip's cable and plug)."""
     voxel_size: float = 0.002
     scales: Optional[Tuple[float, ...]] = None
     """Scales (m) the object query searches (None: the scene's own grid)."""
-    flood_fill: FloodFillConfig = field(default_factory=lambda: FloodFillConfig(threshold=2.0))
-    """The fill; its threshold caps the feature distance (relative to the cloud's spread), the competitors decide."""
+    flood_fill: FloodFillConfig = field(default_factory=FloodFillConfig)
+    """The fill (radius, method). Its threshold applies only when the top-down view shows no background; otherwise
+    the cap below and the competitors decide."""
+    same_object_fraction: float = 0.5
+    """A point (or another top-down region) may look this fraction of the table's feature distance from the seed and
+    still be the same object's: parts differ, objects differ more, the table most."""
     min_competitor_pixels: int = 20
     """Foreground regions of the top-down view smaller than this are noise, not objects to tell apart."""
 
@@ -208,16 +213,24 @@ def _instance_seeds(relevancy: np.ndarray, fg: np.ndarray, config: ObjectExtract
     return keep[: config.max_instances]
 
 
-def _competitors(view: SceneView, fg: np.ndarray, pix: int, project, reference: np.ndarray, cap: float,
-                 config: ObjectExtractionConfig) -> np.ndarray:
-    """Projected features the object must look less like than its seed: the median of the top-down view's
-    background, and of each other foreground region farther than ``cap`` from ``reference`` (a region that close
-    may be a part of the same object that the view shows apart, a handle beyond a gap)."""
+def _competitors(view: SceneView, fg: np.ndarray, pix: int, project, reference: np.ndarray,
+                 config: ObjectExtractionConfig) -> Tuple[np.ndarray, Optional[float]]:
+    """What the object must look less like than its seed, and how far its own parts may look from the seed.
+
+    The competitors are the projected median features of the top-down view's background (the table) and of each other
+    foreground region farther from ``reference`` than the cap. The cap is ``same_object_fraction`` of the
+    background's distance from the reference: the table is the one thing in every view that is surely something
+    else, so how different it looks sets the scale of "different" for this view and these features (a region closer
+    than that may be a part of the same object that the view shows apart: a handle beyond a gap, a plug at the end
+    of its cable). None when the view has no background (the fill's own threshold then applies)."""
     valid = view.valid
     out = []
+    cap = None
     bg = valid & ~fg
     if bg.any():
-        out.append(np.median(project(view.dino[bg]), axis=0))
+        background = np.median(project(view.dino[bg]), axis=0)
+        out.append(background)
+        cap = config.same_object_fraction * float(np.linalg.norm(background - reference.reshape(-1)))
     regions, n = ndimage.label(fg)
     own = regions.ravel()[pix]
     for r in range(1, n + 1):
@@ -225,9 +238,9 @@ def _competitors(view: SceneView, fg: np.ndarray, pix: int, project, reference: 
         if r == own or sel.sum() < config.min_competitor_pixels:
             continue
         med = np.median(project(view.dino[sel]), axis=0)
-        if np.linalg.norm(med - reference.reshape(-1)) > cap:
+        if cap is None or np.linalg.norm(med - reference.reshape(-1)) > cap:
             out.append(med)
-    return np.stack(out) if out else np.zeros((0, reference.size), np.float32)
+    return (np.stack(out) if out else np.zeros((0, reference.size), np.float32)), cap
 
 
 def _seed_dino(dino: np.ndarray, fg: np.ndarray, pix: int) -> np.ndarray:
@@ -293,12 +306,13 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
             raise ObjectNotFoundError(f"the orbit views around the seed {seed.round(3).tolist()} for {phrase!r} saw nothing")
         t_orbit = time.perf_counter() - t1
         project = lambda f: projection.project(f, num_components=cfg.fill_components)  # noqa: E731
-        fill = cfg.flood_fill.setup(points, dino, projection=project)
+        reference = project(_seed_dino(view.dino, fg, pix))
+        competitors, cap = _competitors(view, fg, pix, project, reference, cfg)
+        fill_cfg = cfg.flood_fill if cap is None else replace(cfg.flood_fill, threshold=cap, relative_threshold=False)
+        fill = fill_cfg.setup(points, dino, projection=project)
         # The reference is the seed pixel's own DINO in the top-down render (median of its foreground 3x3
         # neighbourhood): the cloud point nearest the seed may be an off-surface rim point of a NeRF, or the
         # table beside a thin, low part.
-        reference = project(_seed_dino(view.dino, fg, pix))
-        competitors = _competitors(view, fg, pix, project, reference, fill.threshold, cfg)
         idx = fill.fill(seed, reference=reference, competitors=competitors)
         mask = np.zeros(len(points), dtype=bool)
         mask[idx] = True

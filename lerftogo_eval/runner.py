@@ -211,7 +211,9 @@ class SceneRunner:
             rec["part_scale_m"] = getattr(result.part, "scale", None)
         say("motion planning and execution")
         obj_pts = None if ex is None else ex.points
-        idx, outcome, tried = self._select_and_execute(grasps, obj_pts, rec["timings"])
+        # what travels with the gripper on the lift: every point the proposals counted as the object's
+        moving = None if ex is None else result.proposal_cloud.points[result.proposal_mask]
+        idx, outcome, tried = self._select_and_execute(grasps, moving, rec["timings"])
         rec["num_grasps"] = int(len(grasps))
         rec["selected_index"] = idx
         rec["infeasible"] = {"count": len(tried),
@@ -252,7 +254,7 @@ class SceneRunner:
                                True, None if ex is None else ex.seed, obj_pts,
                                None if result.part is None else result.part.relevancy, grasps, idx, tried,
                                bool(rec["success"]))
-            rec["funnel"] = failure_stage(self.gt, ev, self._feasible(grasps, obj_pts), self.funnel,
+            rec["funnel"] = failure_stage(self.gt, ev, self._feasible(grasps, moving), self.funnel,
                                           self.plan.config.judging).to_dict()
         rec["timings"]["judging_s"] = time.perf_counter() - t
         rec["timings"]["total_s"] = time.perf_counter() - t_query

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Literal, Optional, Sequence, Tuple
 
 import numpy as np
 from jaxtyping import Float
@@ -156,6 +156,9 @@ class MotionPlannerConfig:
     """Cloud points lower than table_height + this are the table itself and are dropped."""
     cloud_margin: float = 0.01
     """Arm links keep this clearance from cloud points."""
+    object_attach_radius: float = 0.01
+    """With ``object_points`` given, cloud points this close to one of them are the grasped object's and travel with
+    the gripper on the lift (a perceived cloud samples the object where its extraction did not)."""
     lift_ignore_radius: float = 0.08
     """During the lift, cloud points this close to the grasp centre travel with the object and are ignored
     (used when no ``object_points`` are given)."""
@@ -164,7 +167,19 @@ class MotionPlannerConfig:
     max_branch_jump: float = 1.0
     """Largest joint change allowed between pre-grasp, grasp and post-grasp (a bigger one is a branch switch)."""
     max_approach_deviation: float = 0.02
-    """The TCP may stray this far from the straight approach line during the joint-space interpolation."""
+    """The TCP may stray this far from the straight approach line during the joint-space interpolation
+    (``approach_path="joint"``)."""
+    approach_path: Literal["linear", "joint"] = "linear"
+    """How the arm moves pre-grasp -> grasp -> post-grasp: ``linear`` along the straight TCP lines (the driver's
+    moveL and the simulated gripper; checked on IK solutions every ``linear_step`` along them, each the nearest to the
+    last, so the checked joints follow the line to a millimetre), or ``joint``, the paper's one linear interpolation
+    between the three IK configurations (moveJ; the TCP may stray ``max_approach_deviation`` off the line, too far
+    for a pinch under a glass's bowl)."""
+    linear_step: float = 0.005
+    """Spacing (m) of the IK solutions along a straight approach or lift."""
+    max_linear_joint_step: float = 0.3
+    """A larger joint change between neighbouring IK solutions along a straight line is a branch switch (the
+    controller's moveL would fail there)."""
     singularity_margin: float = 0.05
     """Reject configurations with |sin q5| below this (wrist singularity: unstable IK, fast wrist spins)."""
     workspace: Workspace = field(default_factory=Workspace)
@@ -227,7 +242,7 @@ class MotionPlanner:
         mask = np.all((local >= lo - 1e-9) & (local <= hi + 1e-9), axis=1)
         if lift:
             if object_tree is not None:
-                d, _ = object_tree.query(self.points, k=1, distance_upper_bound=0.005)
+                d, _ = object_tree.query(self.points, k=1, distance_upper_bound=self.config.object_attach_radius)
                 mask |= np.isfinite(d)
             else:
                 mask |= np.linalg.norm(self.points - grasp.center, axis=1) < self.config.lift_ignore_radius
@@ -406,21 +421,32 @@ class MotionPlanner:
             return f"pre/post-grasp need a {jump:.2f} rad reconfiguration of the arm (IK branch switch)"
         if min(abs(math.sin(q[4])) for q in (q_pre, q_g, q_post)) < cfg.singularity_margin:
             return "the path passes through a wrist singularity"
-        approach = self.interpolate(q_pre, q_g)
-        lift = self.interpolate(q_g, q_post)
-        # Straightness of the joint-space approach in Cartesian space.
-        p = robot.fk_tcp(approach)[:, :3, 3]
-        a0, a1 = T_pre[:3, 3], T_grasp[:3, 3]
-        d = a1 - a0
-        t = np.clip((p - a0) @ d / max(float(d @ d), 1e-12), 0.0, 1.0)
-        dev = float(np.max(np.linalg.norm(p - (a0 + t[:, None] * d), axis=1)))
-        if dev > cfg.max_approach_deviation:
-            return f"the joint-space approach strays {dev * 100:.1f} cm from the straight approach line"
+        if cfg.approach_path == "linear":
+            back = self._straight_chain(q_g, T_grasp, T_pre, "approach")
+            up = self._straight_chain(q_g, T_grasp, T_post, "lift")
+            if isinstance(back, str) or isinstance(up, str):
+                return back if isinstance(back, str) else up
+            q_pre, q_post = back[-1], up[-1]
+            approach = self._densify(back[::-1])
+            lift = self._densify(up)
+        else:
+            approach = self.interpolate(q_pre, q_g)
+            lift = self.interpolate(q_g, q_post)
+            # Straightness of the joint-space approach in Cartesian space.
+            p = robot.fk_tcp(approach)[:, :3, 3]
+            a0, a1 = T_pre[:3, 3], T_grasp[:3, 3]
+            d = a1 - a0
+            t = np.clip((p - a0) @ d / max(float(d @ d), 1e-12), 0.0, 1.0)
+            dev = float(np.max(np.linalg.norm(p - (a0 + t[:, None] * d), axis=1)))
+            if dev > cfg.max_approach_deviation:
+                return f"the joint-space approach strays {dev * 100:.1f} cm from the straight approach line"
         reason = (cfg.workspace.joint_path_violation(robot, [q_start, q_pre], "transit to pre-grasp")
                   or cfg.workspace.joint_path_violation(robot, [q_pre, q_g, q_post], "approach and lift"))
         if reason:
             return reason
-        for qs, phase, excl in ((np.stack([q_pre, q_g, q_post]), "the waypoints", excl_approach),
+        # At the post-grasp pose the object has been lifted with the gripper: its points are not obstacles there.
+        for qs, phase, excl in ((np.stack([q_pre, q_g]), "the waypoints", excl_approach),
+                                (q_post[None], "the post-grasp waypoint", excl_lift),
                                 (approach, "the approach", excl_approach), (lift, "the lift", excl_lift)):
             reason = self.check_configurations(qs, grasp, phase, excl)
             if reason:
@@ -438,6 +464,32 @@ class MotionPlanner:
             path=np.concatenate([approach, lift[1:]]), grasp_index_in_path=len(approach) - 1, transit=transit,
             T_pre=T_pre, T_grasp=T_grasp, T_post=T_post, open_width=robot.gripper.opening(grasp.width), flipped=flipped,
         )
+
+    def _straight_chain(self, q_from: np.ndarray, T_from: np.ndarray, T_to: np.ndarray, what: str) -> "np.ndarray | str":
+        """IK solutions along the straight TCP line T_from -> T_to (same orientation), each the nearest to the last,
+        starting from ``q_from`` at T_from; or why the line cannot be followed."""
+        cfg, robot = self.config, self.robot
+        n = max(1, int(math.ceil(np.linalg.norm(T_to[:3, 3] - T_from[:3, 3]) / cfg.linear_step)))
+        chain = [np.asarray(q_from, float)]
+        for k in range(1, n + 1):
+            T = T_from.copy()
+            T[:3, 3] = T_from[:3, 3] + (T_to[:3, 3] - T_from[:3, 3]) * (k / n)
+            q = robot.ik_nearest(T, chain[-1])
+            if q is None:
+                return f"the straight {what} leaves the arm's reach or joint limits"
+            if float(np.max(np.abs(q - chain[-1]))) > cfg.max_linear_joint_step:
+                return f"the straight {what} needs an IK branch switch"
+            chain.append(q)
+        return np.stack(chain)
+
+    def _densify(self, chain: np.ndarray) -> np.ndarray:
+        """Joint-space interpolation between neighbouring IK solutions, no joint moving more than ``max_joint_step``."""
+        out = [chain[:1]]
+        for a, b in zip(chain[:-1], chain[1:]):
+            n = max(1, int(math.ceil(float(np.max(np.abs(b - a))) / self.config.max_joint_step)))
+            t = np.linspace(0.0, 1.0, n + 1)[1:, None]
+            out.append(a[None] + t * (b - a)[None])
+        return np.concatenate(out)
 
     def select_grasp(self, grasps: Float[np.ndarray, "N 17"], q_start: Float[np.ndarray, "6"],
                      object_points: Optional[Float[np.ndarray, "Q 3"]] = None,

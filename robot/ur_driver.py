@@ -214,9 +214,10 @@ class URDriverConfig:
     linear_speed: float = 0.05
     """m/s for the approach and the lift (joint-space moves are slowed to about this TCP speed)."""
     linear_acceleration: float = 0.5
-    approach: Literal["joint", "linear"] = "joint"
-    """'joint': moveJ to the planned configurations (exactly the path the planner checked);
-    'linear': moveL to the planned TCP poses (a straight line; the controller picks its IK)."""
+    approach: Literal["joint", "linear"] = "linear"
+    """'linear': moveL to the planned TCP poses (a straight line: what the motion planner checks by default,
+    ``MotionPlannerConfig.approach_path``); 'joint': moveJ to the planned configurations (for plans made with
+    ``approach_path="joint"``)."""
     dry_run: bool = False
     """Validate and print every command, send none (no connection is made)."""
     dry_run_q: Optional[Tuple[float, ...]] = None

@@ -52,14 +52,22 @@ def test_pre_and_post_grasp_geometry():
     np.testing.assert_allclose(tcp[2, :3, 3], tips + [0, 0, 0.10], atol=1e-7)  # 10 cm up in world z
     for T in tcp:  # same orientation throughout; the TCP z is the approach
         np.testing.assert_allclose(T[:3, 2], g.approach, atol=1e-7)
-    # The path is the joint-space straight line through the three configurations.
+    # By default the checked path follows the straight TCP lines (moveL): approach along the approach, lift up z.
     path, k = plan.path, plan.grasp_index_in_path
     np.testing.assert_allclose(path[0], plan.q_pre)
     np.testing.assert_allclose(path[k], plan.q_grasp)
     np.testing.assert_allclose(path[-1], plan.q_post)
-    steps = np.diff(path[: k + 1], axis=0)
-    np.testing.assert_allclose(steps, np.broadcast_to(steps[0], steps.shape), atol=1e-12)
     assert np.abs(np.diff(path, axis=0)).max() <= MotionPlannerConfig().max_joint_step + 1e-12
+    p = setup.fk_tcp(path)[:, :3, 3]
+    on_approach = p[: k + 1] - tips
+    lateral = on_approach - np.outer(on_approach @ g.approach, g.approach)
+    assert np.abs(lateral).max() < 1e-3  # within a millimetre of the straight approach line
+    assert np.abs(p[k:, :2] - tips[:2]).max() < 1e-3  # the lift goes straight up
+    # The paper's variant: one joint-space straight line through the three configurations (moveJ).
+    joint = plan_grasp(row, HOME, config=MotionPlannerConfig(approach_path="joint"))
+    assert joint.feasible, joint.reason
+    steps = np.diff(joint.path[: joint.grasp_index_in_path + 1], axis=0)
+    np.testing.assert_allclose(steps, np.broadcast_to(steps[0], steps.shape), atol=1e-12)
 
 
 def test_wrist_flip_gives_the_same_plan_set():

@@ -128,8 +128,8 @@ def test_connect_sets_the_tcp_and_verifies_kinematics():
         bad.connect()
 
 
-def test_normal_plan_sends_movej_in_order_with_the_planned_targets():
-    driver, control, receive, gripper = make_driver()
+def test_joint_approach_sends_movej_in_order_with_the_planned_targets():
+    driver, control, receive, gripper = make_driver(approach="joint")
     plan = top_down_plan()
     with driver:
         report = driver.execute_grasp_plan(plan)
@@ -218,8 +218,8 @@ def test_dry_run_connects_to_nothing_and_sends_nothing():
     assert report.dry_run and report.steps[-1] == "lift"
     assert gripper.calls == []
     names = [c[0] for c in driver.commands]
-    assert names == ["gripper.open", "moveJ", "moveJ", "gripper.close", "moveJ"]
-    np.testing.assert_allclose(driver.commands[-1][1][0], plan.q_post)
+    # the default approach: moveJ to the pre-grasp, then straight moveL in and up (what the planner checked)
+    assert names == ["gripper.open", "moveJ", "moveL", "gripper.close", "moveL"]
     # Limits still apply in a dry run.
     with pytest.raises(LimitViolation):
         driver.move_j(HOME, speed=5.0)

@@ -74,8 +74,10 @@ class AntipodalConfig:
     """Object points within this of a seed give its local principal axes."""
     closing_angles: int = 4
     """Closing axes across the local major axis (evenly over 180 deg), plus the major axis itself."""
-    approach_angles: int = 8
-    """Approaches about each closing axis (evenly over 360 deg)."""
+    approach_angles: int = 12
+    """Approaches about each closing axis (evenly over 360 deg): 30 deg apart, so a side grasp under an overhang (a
+    glass's stem) also comes 30 and 60 deg from above, which the arm reaches where a level one would drag the upper
+    arm along the table."""
     max_approach_up: float = 0.2
     """Approaches whose direction points up by more than this (``x . up``) are not tried."""
     min_reach_alignment: float = -0.6
