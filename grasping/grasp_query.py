@@ -92,12 +92,22 @@ class GraspQueryResult:
 def proposal_cloud(cloud: SceneCloud, obj: ExtractedObject, object_mask: Bool[np.ndarray, "N"],
                    radius: float) -> Tuple[SceneCloud, Bool[np.ndarray, "P"]]:
     """The scene cloud joined with the object-centric cloud's points that lie farther than ``radius`` from every
-    scene point (what the training views missed), and the object's mask over the result."""
+    scene point (what the training views missed), and the object's mask over the result. On the object, the normals
+    are the object-centric views' (from their rendered depth, :func:`grasping.view_normals.view_normals`) wherever
+    one lies within ``radius``: a neighbourhood's normal tilts on every part thinner than the neighbourhood (a
+    joystick's cap, a stick), which is exactly where the grasps' contact normals matter."""
     d, _ = cKDTree(cloud.points).query(obj.cloud_points, distance_upper_bound=radius)
     new = ~np.isfinite(d)
+    normals = cloud.normals.copy()
+    has_normal = np.linalg.norm(obj.cloud_normals, axis=1) > 0.5
+    if has_normal.any() and object_mask.any():
+        on = np.flatnonzero(object_mask)
+        d_n, j = cKDTree(obj.cloud_points[has_normal]).query(cloud.points[on], distance_upper_bound=radius)
+        found = np.isfinite(d_n)
+        normals[on[found]] = obj.cloud_normals[has_normal][j[found]]
     points = np.concatenate([cloud.points, obj.cloud_points[new]])
     colors = np.concatenate([cloud.colors, np.asarray(obj.cloud_colors, dtype=cloud.colors.dtype)[new]])
-    normals = np.concatenate([cloud.normals, obj.cloud_normals[new]])
+    normals = np.concatenate([normals, obj.cloud_normals[new]])
     return SceneCloud(points, colors, normals), np.concatenate([object_mask, obj.mask[new]])
 
 

@@ -1,4 +1,4 @@
-"""Rank grasps by task semantics: s = w_sem * median part relevancy in the grasp volume + w_geom * confidence.
+"""Rank grasps by task semantics: s = w_sem * part relevancy in the grasp volume + w_geom * confidence.
 
 The paper ("Grasping"): "The semantic score s_sem for a given grasp is computed as the median LERF
 relevancy of points within the grasp volume. The geometric score s_geom is the confidence output from
@@ -10,7 +10,13 @@ depth``, ``|z| <= finger_width/2``, each grasp's own width and depth), the volum
 the benchmark's judge reads; the points are the *object's* points (the flood-fill mask) with their
 conditional part relevancy; a grasp with no object point in its volume scores 0
 semantically; the median of an even count is the mean of the two middle values. The geometric score
-is the planner's confidence (column 0 of the input rows). The returned rows carry the combined score
+is the planner's confidence (column 0 of the input rows).
+
+One change to the paper's s_sem: ``(1 - semantic_mean_weight) * median + semantic_mean_weight * mean`` of the
+relevancy in the grasp volume (``semantic_mean_weight = 0`` is the paper's). The median saturates: every grasp
+whose jaws hold more of the part than not scores the part's relevancy, so a cork grasp whose jaws are half neck
+ties with one wholly on the cork and the 5 % geometric term picks between them. The mean keeps the share of the
+jaws on the part in the score; the median keeps its robustness to a few off-part points. The returned rows carry the combined score
 ``s`` in column 0, best first; the parts are returned alongside.
 """
 
@@ -27,13 +33,16 @@ from scipy.spatial import cKDTree
 from robot.hardware.grasp_row import DEPTH, SCORE, WIDTH, check_grasps, rotations, translations, with_scores
 from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
 
-__all__ = ["RankedGrasps", "RankingConfig", "grasp_volume_median", "points_in_grasp_volumes", "rank_grasps"]
+__all__ = ["RankedGrasps", "RankingConfig", "grasp_volume_median", "grasp_volume_stats", "points_in_grasp_volumes",
+           "rank_grasps"]
 
 
 @dataclass
 class RankingConfig:
     semantic_weight: float = 0.95
     geometric_weight: float = 0.05
+    semantic_mean_weight: float = 0.25
+    """Share of the mean (the rest is the median) in the semantic score; 0 is the paper's median alone."""
     gripper: ParallelGripper = field(default_factory=lambda: DEFAULT_GRIPPER)
     """Whose pads define the grasp volume."""
 
@@ -49,6 +58,9 @@ class RankedGrasps:
     geometric: Float[np.ndarray, "N"]
     num_points: Int[np.ndarray, "N"]
     """Object points inside each grasp volume."""
+    semantic_median: Optional[Float[np.ndarray, "N"]] = None
+    """The paper's s_sem: the median part relevancy in the grasp volume."""
+    semantic_mean: Optional[Float[np.ndarray, "N"]] = None
 
     def parts(self) -> dict:
         """Score parts as lists, for ``grasps.json``."""
@@ -56,6 +68,8 @@ class RankedGrasps:
             "score": self.score.tolist(),
             "semantic": self.semantic.tolist(),
             "geometric": self.geometric.tolist(),
+            "semantic_median": None if self.semantic_median is None else self.semantic_median.tolist(),
+            "semantic_mean": None if self.semantic_mean is None else self.semantic_mean.tolist(),
             "num_points_in_volume": self.num_points.tolist(),
             "input_index": self.order.tolist(),
         }
@@ -108,10 +122,22 @@ def grasp_volume_median(
     tree: Optional[cKDTree] = None,
 ) -> tuple[Float[np.ndarray, "N"], Int[np.ndarray, "N"]]:
     """Median of ``values`` over the points inside each grasp's jaw box (0 where none), and the counts."""
+    med, cnt, _ = grasp_volume_stats(grasps, points, values, gripper, tree)
+    return med, cnt
+
+
+def grasp_volume_stats(
+    grasps: Float[np.ndarray, "N 17"],
+    points: Float[np.ndarray, "M 3"],
+    values: Float[np.ndarray, "M"],
+    gripper: ParallelGripper = DEFAULT_GRIPPER,
+    tree: Optional[cKDTree] = None,
+) -> tuple[Float[np.ndarray, "N"], Int[np.ndarray, "N"], Float[np.ndarray, "N"]]:
+    """Median, count and mean of ``values`` over the points inside each grasp's jaw box (0 where none)."""
     n = len(check_grasps(grasps))
-    med, cnt = np.zeros(n), np.zeros(n, dtype=np.int64)
+    med, cnt, mean = np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(n)
     if n == 0 or len(points) == 0:
-        return med, cnt
+        return med, cnt, mean
     row, idx = _volume_hits(grasps, np.asarray(points, dtype=np.float64), gripper, tree)
     v = np.asarray(values, dtype=np.float64)[idx]
     cnt = np.bincount(row, minlength=n)
@@ -122,7 +148,8 @@ def grasp_volume_median(
     lo = start[has] + (cnt[has] - 1) // 2
     hi = start[has] + cnt[has] // 2
     med[has] = 0.5 * (v[lo] + v[hi])
-    return med, cnt
+    mean[has] = np.bincount(row, weights=np.asarray(values, dtype=np.float64)[idx], minlength=n)[has] / cnt[has]
+    return med, cnt, mean
 
 
 def rank_grasps(
@@ -138,7 +165,8 @@ def rank_grasps(
         raise ValueError(f"{len(object_points)} object points but {len(relevancy)} relevancy values")
     if not np.all(np.isfinite(relevancy)):
         raise ValueError("relevancy contains NaN or infinite values")
-    semantic, count = grasp_volume_median(g, np.asarray(object_points, dtype=np.float64), relevancy, cfg.gripper)
+    median, count, mean = grasp_volume_stats(g, np.asarray(object_points, dtype=np.float64), relevancy, cfg.gripper)
+    semantic = (1.0 - cfg.semantic_mean_weight) * median + cfg.semantic_mean_weight * mean
     geometric = g[:, SCORE].copy()
     score = cfg.semantic_weight * semantic + cfg.geometric_weight * geometric
     order = np.argsort(-score, kind="stable")
@@ -148,5 +176,7 @@ def rank_grasps(
         score=score[order],
         semantic=semantic[order],
         geometric=geometric[order],
+        semantic_median=median[order],
+        semantic_mean=mean[order],
         num_points=count[order],
     )

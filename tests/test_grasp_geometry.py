@@ -336,14 +336,21 @@ def test_ranking_follows_the_formula():
     ])
     rel = np.array([0.1, 0.5, 0.9, 0.3, 1.0, 1.0, 1.0, 1.0, 0.2, 0.6, 0.4])
     out = rank_grasps(g, pts, rel)
-    sem = np.array([np.median([0.1, 0.5, 0.9, 0.3]), 0.0, np.median([0.2, 0.6, 0.4])])  # 0.4, 0 (no points), 0.4
+    med = np.array([np.median([0.1, 0.5, 0.9, 0.3]), 0.0, np.median([0.2, 0.6, 0.4])])  # 0.4, 0 (no points), 0.4
+    mean = np.array([np.mean([0.1, 0.5, 0.9, 0.3]), 0.0, np.mean([0.2, 0.6, 0.4])])  # 0.45, 0, 0.4
+    w = RankingConfig().semantic_mean_weight
+    sem = (1 - w) * med + w * mean
     expect = 0.95 * sem + 0.05 * np.array([0.8, 0.2, 1.0])
-    np.testing.assert_array_equal(out.order, [2, 0, 1])
-    np.testing.assert_allclose(out.score, expect[[2, 0, 1]], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(out.semantic, sem[[2, 0, 1]], atol=1e-12)
-    np.testing.assert_allclose(out.geometric, [1.0, 0.8, 0.2])
-    np.testing.assert_array_equal(out.num_points, [3, 4, 0])
+    np.testing.assert_array_equal(out.order, [0, 2, 1])  # the mean breaks the medians' tie
+    np.testing.assert_allclose(out.score, expect[[0, 2, 1]], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out.semantic, sem[[0, 2, 1]], atol=1e-12)
+    np.testing.assert_allclose(out.semantic_median, med[[0, 2, 1]], atol=1e-12)
+    np.testing.assert_allclose(out.geometric, [0.8, 1.0, 0.2])
+    np.testing.assert_array_equal(out.num_points, [4, 3, 0])
     np.testing.assert_allclose(out.grasps[:, 0], out.score)
+    paper = rank_grasps(g, pts, rel, RankingConfig(semantic_mean_weight=0.0))  # the paper's median alone
+    np.testing.assert_array_equal(paper.order, [2, 0, 1])
+    np.testing.assert_allclose(paper.score, (0.95 * med + 0.05 * np.array([0.8, 0.2, 1.0]))[[2, 0, 1]], atol=1e-12)
     custom = rank_grasps(g, pts, rel, RankingConfig(semantic_weight=0.5, geometric_weight=0.5))
     np.testing.assert_allclose(custom.score, (0.5 * sem + 0.5 * np.array([0.8, 0.2, 1.0]))[custom.order])
     json.dumps(out.parts())
