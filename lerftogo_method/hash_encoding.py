@@ -85,91 +85,189 @@ def make_level_params(resolutions: list[int], log2_hashmap_size: int) -> Tuple[I
     return torch.tensor(rows, dtype=torch.int32 if small else torch.int64), num_dense
 
 
-def _corners(
-    positions: Float[Tensor, "n 3"], level_params: Int[Tensor, "num_levels 6"], num_dense: int
-) -> Tuple[Int[Tensor, "num_levels 8 n"], Float[Tensor, "num_levels 8 n"], Float[Tensor, "num_levels 3 2 n"]]:
-    """Table rows and trilinear weights of each level's eight cell corners, plus per-axis weights.
+#: On CPU, points are processed in chunks of about this many corner entries (levels x 8 x points), so
+#: that every temporary (~2 MiB of complex64) stays in the L2 cache and is recycled by the allocator
+#: instead of being page-faulted in afresh; on CUDA one chunk holds everything.
+CPU_CHUNK_CORNERS = 1 << 18
 
-    Work is laid out level/corner-major and point-minor, so every elementwise op runs over a long
-    contiguous point axis (broadcasting over tiny trailing dims is several times slower on CPU).
-    Corner ``c = 4 a + 2 b + d`` is the vertex ``(i + a, j + b, k + d)``; its weight is
-    ``w[:, 0, a] * w[:, 1, b] * w[:, 2, d]`` with per-axis weights ``w[:, axis, 0] = 1 - frac`` and
-    ``w[:, axis, 1] = frac``.
+
+def _chunk_points(n: int, num_levels: int, device: torch.device) -> int:
+    if device.type != "cpu":
+        return max(n, 1)
+    return max(64, CPU_CHUNK_CORNERS // (8 * num_levels))
+
+
+def _use_complex(table: Tensor) -> bool:
+    """Whether rows of two features are handled as one complex number (fp32/fp64 on CPU or CUDA).
+
+    A row then is a scalar element: the gather, the trilinear blend and the ``index_add_`` need no
+    broadcasting over a trailing feature axis of size two (several times slower on CPU), and complex
+    arithmetic on such rows is exactly the per-feature real arithmetic used here (sums, and products
+    with real weights, carried as complex numbers with zero imaginary part).
     """
-    n = positions.shape[0]
-    num_levels = level_params.shape[0]
-    res_f = level_params[:, _RES].to(positions.dtype)[:, None, None]  # [L, 1, 1]
-    # NaN would become an arbitrary int and index out of the table: map it to 0 (with zero gradient).
-    scaled = positions.nan_to_num(0.0).clamp(0.0, 1.0).t()[None] * res_f  # [L, 3, n]
-    # Lower corner; capping it at N - 1 keeps x == 1 inside the last cell (with frac == 1).
-    lower = torch.minimum(torch.floor(scaled), res_f - 1.0)
-    frac = scaled - lower
-    axis_w = torch.stack((1.0 - frac, frac), dim=2)  # [L, 3, 2, n]
-    wx, wy, wz = axis_w.unbind(dim=1)  # each [L, 2, n]
-    corner_w = wx[:, :, None, None] * (wy[:, :, None] * wz[:, None])[:, None]  # [L, 2, 2, 2, n]
+    return (
+        table.shape[-1] == 2
+        and table.dtype in (torch.float32, torch.float64)
+        and table.device.type in ("cpu", "cuda")
+        and table.is_contiguous()
+        and table.storage_offset() % 2 == 0
+    )
 
-    # Axis terms at offsets 0 and 1, masked per level; the level's first row rides on the x term (its
-    # bits lie above the mask, so adding it commutes with both the sum and the xor below).
+
+def _cells(
+    p: Float[Tensor, "3 m"], res_f: Float[Tensor, "num_levels 1 1"], level_params: Int[Tensor, "num_levels 6"]
+) -> Tuple[Int[Tensor, "num_levels 3 m"], Float[Tensor, "num_levels 3 m"]]:
+    """Each level's lower cell corner (integer) and the position's fraction inside the cell."""
+    scaled = p[None] * res_f  # [L, 3, m]
+    lower = torch.floor(scaled)
+    torch.minimum(lower, res_f - 1.0, out=lower)  # keeps x == 1 inside the last cell (with frac == 1)
+    frac = scaled.sub_(lower)
+    return lower.to(level_params.dtype), frac
+
+
+def _corner_index(
+    lower: Int[Tensor, "num_levels 3 m"],
+    level_params: Int[Tensor, "num_levels 6"],
+    num_dense: int,
+    out: Optional[Tensor] = None,
+) -> Int[Tensor, "num_levels 8 m"]:
+    """Table rows of each level's eight cell corners; corner ``c = 4 a + 2 b + d`` is vertex ``(i + a, j + b, k + d)``.
+
+    Per axis, the terms at offsets 0 and 1 are built once (``[L, 3, 2, m]``) and masked per hashed level;
+    the level's first row rides on the x term (its bits lie above the mask, so adding it commutes with
+    both the dense sum and the xor). Two broadcasting ops then give all eight corners, written into
+    ``out`` (``L * 8 * m`` elements) when given.
+    """
+    num_levels, _, m = lower.shape
     mult = level_params[:, _MUL, None]  # [L, 3, 1]
-    base = lower.to(level_params.dtype) * mult
-    terms = torch.stack((base, base + mult), dim=2)  # [L, 3, 2, n]
-    terms &= level_params[:, _MASK, None, None, None]
+    terms = torch.empty((num_levels, 3, 2, m), dtype=lower.dtype, device=lower.device)
+    torch.mul(lower, mult, out=terms[:, :, 0])
+    torch.add(terms[:, :, 0], mult, out=terms[:, :, 1])
+    if num_dense < num_levels:  # dense levels' mask is all ones
+        terms[num_dense:] &= level_params[num_dense:, _MASK, None, None, None]
     terms[:, 0] += level_params[:, _OFFSET, None, None]
-    tx, ty, tz = terms.unbind(dim=1)  # each [L, 2, n]
-
-    index = torch.empty((num_levels, 2, 2, 2, n), dtype=level_params.dtype, device=positions.device)
+    tx, ty, tz = terms.unbind(dim=1)  # each [L, 2, m]
+    if out is None:
+        out = torch.empty(num_levels * 8 * m, dtype=lower.dtype, device=lower.device)
+    index = out.view(num_levels, 2, 2, 2, m)
     if num_dense > 0:  # dense levels: mixed-radix sum
         d = slice(0, num_dense)
-        torch.add((tx[d, :, None] + ty[d, None])[:, :, :, None], tz[d, None, None], out=index[d])
+        torch.add(torch.add(tx[d, :, None], ty[d, None])[:, :, :, None], tz[d, None, None], out=index[d])
     if num_dense < num_levels:  # hashed levels: xor
         h = slice(num_dense, num_levels)
         xy = torch.bitwise_xor(tx[h, :, None], ty[h, None])
         torch.bitwise_xor(xy[:, :, :, None], tz[h, None, None], out=index[h])
-    return index.view(num_levels, 8, n), corner_w.view(num_levels, 8, n), axis_w
+    return index.view(num_levels, 8, m)
 
 
-def _pairs_as_complex(t: Tensor) -> bool:
-    """Whether rows of two features can be handled as one complex number (fp32/fp64 on CPU or CUDA).
+def _unit_positions(positions: Float[Tensor, "n 3"]) -> Float[Tensor, "3 n"]:
+    """Positions clamped to ``[0, 1]``, axis-major; NaN reads as 0 (it would index out of the table)."""
+    return positions.nan_to_num(0.0).clamp(0.0, 1.0).t().contiguous()
 
-    A row then is a scalar element: gathers, blends and ``index_add_`` avoid the slow per-row inner loop
-    of size two. Complex arithmetic on such rows is exactly the per-feature real arithmetic used here
-    (sums, and products with real weights).
+
+def _corners(
+    positions: Float[Tensor, "n 3"], level_params: Int[Tensor, "num_levels 6"], num_dense: int
+) -> Tuple[Int[Tensor, "num_levels 8 n"], Float[Tensor, "num_levels 8 n"]]:
+    """Table rows and trilinear weights of every level's eight cell corners (unchunked; for tests and tools)."""
+    p = _unit_positions(positions)
+    res_f = level_params[:, _RES].to(p.dtype)[:, None, None]
+    lower, frac = _cells(p, res_f, level_params)
+    w = torch.stack((1.0 - frac, frac), dim=2)  # [L, 3, 2, n]
+    wx, wy, wz = w.unbind(dim=1)
+    corner_w = wx[:, :, None, None] * (wy[:, :, None] * wz[:, None])[:, None]
+    return _corner_index(lower, level_params, num_dense), corner_w.reshape(level_params.shape[0], 8, -1)
+
+
+class _Rows:
+    """The table seen as one scalar (complex) or one ``f``-vector (real) per row; shapes below use ``*f``."""
+
+    def __init__(self, table: Tensor) -> None:
+        self.complex = _use_complex(table)
+        self.values = torch.view_as_complex(table) if self.complex else table  # [rows] or [rows, f]
+        self.feat = () if self.complex else (table.shape[1],)
+
+    def weights(self, frac: Float[Tensor, "num_levels 3 m"]) -> Tensor:
+        """Per-axis fractions in the values' dtype and shape: ``[L, 3, m, *1]``."""
+        if self.complex:
+            return torch.complex(frac, torch.zeros_like(frac))
+        return frac[..., None]
+
+    def gather(self, index: Int[Tensor, "num_levels 8 m"]) -> Tensor:
+        """Corner values ``[L, 2, 2, 2, m, *f]`` (axes x, y, z offsets), one gather."""
+        rows = self.values.index_select(0, index.reshape(-1))
+        return rows.view(*index.shape[:1], 2, 2, 2, index.shape[-1], *self.feat)
+
+
+def _blend(c: Tensor, w: Tensor) -> Tensor:
+    """Trilinear blend of corner values ``[L, 2, 2, 2, m, *f]`` by per-axis fractions ``[L, 3, m, *1]``: three lerps."""
+    wx, wy, wz = w.unbind(dim=1)
+    cz = torch.lerp(c[:, :, :, 0], c[:, :, :, 1], wz[:, None, None])  # [L, 2, 2, m]
+    cy = torch.lerp(cz[:, :, 0], cz[:, :, 1], wy[:, None])  # [L, 2, m]
+    return torch.lerp(cy[:, 0], cy[:, 1], wx)  # [L, m]
+
+
+def _blend_with_slopes(c: Tensor, w: Tensor) -> Tensor:
+    """Derivatives of :func:`_blend` w.r.t. the x, y and z fractions: ``[L, 3, m, *f]``."""
+    wx, wy, wz = w.unbind(dim=1)
+    dz = c[:, :, :, 1] - c[:, :, :, 0]  # [L, 2, 2, m]
+    cz = torch.lerp(c[:, :, :, 0], c[:, :, :, 1], wz[:, None, None])
+    dy = cz[:, :, 1] - cz[:, :, 0]  # [L, 2, m]
+    cy = torch.lerp(cz[:, :, 0], cz[:, :, 1], wy[:, None])
+    dx = cy[:, 1] - cy[:, 0]
+    dy = torch.lerp(dy[:, 0], dy[:, 1], wx)
+    dz = torch.lerp(torch.lerp(dz[:, 0, 0], dz[:, 0, 1], wy), torch.lerp(dz[:, 1, 0], dz[:, 1, 1], wy), wx)
+    return torch.stack((dx, dy, dz), dim=1)
+
+
+def _corner_grads(g: Tensor, w: Tensor) -> Tensor:
+    """``w_corner * g`` for the eight corners, ``[L, 2, 2, 2, m, *f]``, from ``g`` ``[L, m, *f]`` axis by axis.
+
+    Per axis the offset-1 share is ``g * frac`` and the offset-0 share the remainder ``g - g * frac``: one
+    product and one difference per axis, and no ``1 - frac`` tensors.
     """
-    return (
-        t.shape[-1] == 2
-        and t.dtype in (torch.float32, torch.float64)
-        and t.device.type in ("cpu", "cuda")
-        and t.is_contiguous()
-        and t.storage_offset() % 2 == 0
-    )
+    wx, wy, wz = w.unbind(dim=1)  # each [L, m, *1]
+    num_levels, rest = g.shape[0], g.shape[1:]
+    gx = torch.empty((num_levels, 2, *rest), dtype=g.dtype, device=g.device)
+    torch.mul(g, wx, out=gx[:, 1])
+    torch.sub(g, gx[:, 1], out=gx[:, 0])
+    gxy = torch.empty((num_levels, 2, 2, *rest), dtype=g.dtype, device=g.device)
+    torch.mul(gx, wy[:, None], out=gxy[:, :, 1])
+    torch.sub(gx, gxy[:, :, 1], out=gxy[:, :, 0])
+    out = torch.empty((num_levels, 2, 2, 2, *rest), dtype=g.dtype, device=g.device)
+    torch.mul(gxy, wz[:, None, None], out=out[:, :, :, 1])
+    torch.sub(gxy, out[:, :, :, 1], out=out[:, :, :, 0])
+    return out
 
 
-def _table_grad(
-    index: Int[Tensor, "num_levels 8 n"],
-    corner_w: Float[Tensor, "num_levels 8 n"],
-    grad_out: Float[Tensor, "num_levels n f"],
-    rows: int,
-) -> Float[Tensor, "rows f"]:
-    """``sum_points w_corner * grad_out`` per table row: one zero tensor, one scatter.
+class TableGradStorage:
+    """Reusable memory for a CPU table gradient.
 
-    Row-wise ``index_add_`` on a 2-D tensor is slow on CPU, so rows are made scalar: two-feature rows
-    as complex numbers (see :func:`_pairs_as_complex`), otherwise flat element indices ``row * f + feature``.
+    Each step's table gradient is dense (Adam reads all of it), but on CPU a fresh multi-MiB
+    ``torch.zeros`` is page-faulted in (glibc serves blocks above 32 MiB by ``mmap``): for a 2^19-row,
+    16-level table that costs several times the rest of the backward. This keeps the last gradient's
+    storage and hands it out again, zeroed, once no tensor refers to it any more (the optimizer's
+    ``zero_grad`` dropped it); while anything still holds it, a fresh tensor is allocated, so values
+    someone kept are never overwritten. CUDA's caching allocator already recycles memory: no-op there.
     """
-    num_features = grad_out.shape[-1]
-    if _pairs_as_complex(grad_out):
-        contrib = corner_w * torch.view_as_complex(grad_out)[:, None]  # [L, 8, n] complex
-        grad = torch.zeros(rows, dtype=contrib.dtype, device=contrib.device)
-        grad.index_add_(0, index.view(-1), contrib.view(-1))
-        return torch.view_as_real(grad)
-    contrib = corner_w[..., None] * grad_out[:, None]  # [L, 8, n, f]
-    flat = index.reshape(-1, 1).to(torch.int64) * num_features
-    flat = (flat + torch.arange(num_features, device=flat.device)).view(-1)
-    grad = torch.zeros(rows * num_features, dtype=contrib.dtype, device=contrib.device)
-    return grad.scatter_add_(0, flat, contrib.view(-1)).view(rows, num_features)
+
+    def __init__(self) -> None:
+        self._storage: Optional[torch.UntypedStorage] = None
+
+    def zeros(self, numel: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+        storage = self._storage
+        use_count = getattr(torch._C, "_storage_Use_Count", None)  # pylint: disable=protected-access
+        if device.type != "cpu" or use_count is None:
+            return torch.zeros(numel, dtype=dtype, device=device)
+        nbytes = numel * torch.empty((), dtype=dtype).element_size()
+        if storage is not None and storage.nbytes() == nbytes and use_count(storage._cdata) == 1:
+            return torch.empty(0, dtype=dtype).set_(storage, 0, (numel,), (1,)).zero_()
+        grad = torch.zeros(numel, dtype=dtype, device=device)
+        self._storage = grad.untyped_storage()
+        return grad
 
 
 class _HashGridFunction(torch.autograd.Function):
-    """Gather + trilinear blend with a single-scatter table gradient and an analytic position gradient."""
+    """Chunked gather + trilinear blend; backward scatters the saved corners' shares into one gradient."""
 
     @staticmethod
     def forward(  # type: ignore[override]  # pylint: disable=arguments-differ
@@ -178,52 +276,79 @@ class _HashGridFunction(torch.autograd.Function):
         table: Float[Tensor, "rows f"],
         level_params: Int[Tensor, "num_levels 6"],
         num_dense: int,
+        grad_storage: Optional[TableGradStorage],
     ) -> Float[Tensor, "n num_levels f"]:
         n = positions.shape[0]
         num_levels = level_params.shape[0]
-        num_features = table.shape[1]
-        index, corner_w, axis_w = _corners(positions, level_params, num_dense)
-        if _pairs_as_complex(table):  # one gather; a complex row blends without broadcasting over f
-            corners_c = torch.view_as_complex(table).index_select(0, index.view(-1)).view(num_levels, 8, n)
-            out = torch.view_as_real((corners_c * corner_w).sum(dim=1))  # [L, n, 2]
-            corners = torch.view_as_real(corners_c)  # [L, 8, n, 2]
-        else:
-            corners = table.index_select(0, index.view(-1)).view(num_levels, 8, n, num_features)  # one gather
-            out = (corners * corner_w[..., None]).sum(dim=1)  # [L, n, f]
+        rows = _Rows(table)
+        p = _unit_positions(positions)
+        res_f = level_params[:, _RES].to(p.dtype)[:, None, None]
+        out = torch.empty((n, num_levels, *rows.feat), dtype=rows.values.dtype, device=table.device)
+        # Saved for backward, chunk after chunk in one block each: corner rows and per-axis fractions.
+        index_all = torch.empty(num_levels * 8 * n, dtype=level_params.dtype, device=table.device)
+        frac_all = torch.empty(num_levels * 3 * n, dtype=p.dtype, device=table.device)
+        step = _chunk_points(n, num_levels, table.device)
+        for s in range(0, n, step):
+            m = min(step, n - s)
+            lower, frac = _cells(p[:, s : s + m], res_f, level_params)
+            index = _corner_index(lower, level_params, num_dense, out=index_all[num_levels * 8 * s : num_levels * 8 * (s + m)])
+            frac_all[num_levels * 3 * s : num_levels * 3 * (s + m)].view(num_levels, 3, m).copy_(frac)
+            out[s : s + m] = _blend(rows.gather(index), rows.weights(frac)).transpose(0, 1)
 
-        ctx.need_pos_grad = ctx.needs_input_grad[0]
         ctx.num_rows = table.shape[0]
+        ctx.grad_storage = grad_storage
+        ctx.need_pos_grad = ctx.needs_input_grad[0]
         if ctx.need_pos_grad:
             inside = ((positions >= 0.0) & (positions <= 1.0)).to(positions.dtype)  # clamped => zero grad
-            ctx.save_for_backward(index, corner_w, axis_w, corners, inside, level_params)
+            ctx.save_for_backward(index_all, frac_all, level_params, table, inside)
         else:
-            ctx.save_for_backward(index, corner_w)
-        return out.transpose(0, 1).contiguous()  # [n, L, f]
+            ctx.save_for_backward(index_all, frac_all, level_params, table)
+        return torch.view_as_real(out) if rows.complex else out
 
     @staticmethod
     @once_differentiable
     def backward(  # type: ignore[override]  # pylint: disable=arguments-differ
         ctx: Any, grad_out: Float[Tensor, "n num_levels f"]
-    ) -> Tuple[Optional[Tensor], Optional[Tensor], None, None]:
-        grad_out = grad_out.transpose(0, 1).contiguous()  # [L, n, f], the layout of the saved tensors
-        index, corner_w = ctx.saved_tensors[:2]
-        grad_table = _table_grad(index, corner_w, grad_out, ctx.num_rows) if ctx.needs_input_grad[1] else None
-
+    ) -> Tuple[Optional[Tensor], Optional[Tensor], None, None, None]:
+        index_all, frac_all, level_params, table = ctx.saved_tensors[:4]
+        rows = _Rows(table)
+        num_levels, n = level_params.shape[0], grad_out.shape[0]
+        num_features = table.shape[1]
+        need_table = ctx.needs_input_grad[1]
+        grad_table = None
+        if need_table:
+            storage = ctx.grad_storage or TableGradStorage()
+            grad_table = storage.zeros(table.shape[0] if rows.complex else table.numel(), rows.values.dtype, table.device)
         grad_pos = None
         if ctx.need_pos_grad:
-            _, _, axis_w, corners, inside, level_params = ctx.saved_tensors
-            num_levels, n = grad_out.shape[:2]
-            # d out / d x_axis = N * sum_corners (d w_corner / d frac_axis) <corner feature, grad_out>, where
-            # d w_corner / d frac_axis is the other two axes' weights times -1 (offset 0) or +1 (offset 1).
-            g = (corners * grad_out[:, None]).sum(dim=-1).view(num_levels, 2, 2, 2, n)  # corner axes x, y, z
-            wx, wy, wz = axis_w.unbind(dim=1)  # each [L, 2, n]
-            dx = ((g[:, 1] - g[:, 0]) * (wy[:, :, None] * wz[:, None])).sum(dim=(1, 2))
-            dy = ((g[:, :, 1] - g[:, :, 0]) * (wx[:, :, None] * wz[:, None])).sum(dim=(1, 2))
-            dz = ((g[:, :, :, 1] - g[:, :, :, 0]) * (wx[:, :, None] * wy[:, None])).sum(dim=(1, 2))
-            d = torch.stack((dx, dy, dz), dim=1)  # [L, 3, n]
-            res = level_params[:, _RES, None, None].to(d.dtype)
-            grad_pos = (d * res).sum(dim=0).t() * inside
-        return grad_pos, grad_table, None, None
+            grad_pos = torch.empty((3, n), dtype=frac_all.dtype, device=table.device)
+            res_f = level_params[:, _RES].to(grad_pos.dtype)[:, None, None]
+        step = _chunk_points(n, num_levels, table.device)
+        for s in range(0, n, step):
+            m = min(step, n - s)
+            g = grad_out[s : s + m].transpose(0, 1).contiguous()  # [L, m, f], from any layout (e.g. expanded)
+            if rows.complex:
+                g = torch.view_as_complex(g if g.storage_offset() % 2 == 0 else g.clone())
+            index = index_all[num_levels * 8 * s : num_levels * 8 * (s + m)]
+            w = rows.weights(frac_all[num_levels * 3 * s : num_levels * 3 * (s + m)].view(num_levels, 3, m))
+            if grad_table is not None:
+                contrib = _corner_grads(g, w)  # [L, 2, 2, 2, m, *f]
+                if rows.complex:
+                    grad_table.index_add_(0, index, contrib.view(-1))
+                else:
+                    flat = index.view(-1, 1).to(torch.int64) * num_features
+                    flat = flat + torch.arange(num_features, device=flat.device)
+                    grad_table.scatter_add_(0, flat.view(-1), contrib.reshape(-1))
+            if grad_pos is not None:
+                # d out / d x_axis = N * <d blend / d frac_axis, grad_out>, summed over levels.
+                slopes = _blend_with_slopes(rows.gather(index.view(num_levels, 8, m)), w)  # [L, 3, m, *f]
+                dots = (slopes * g.conj()[:, None]).real if rows.complex else (slopes * g[:, None]).sum(dim=-1)
+                grad_pos[:, s : s + m] = (dots * res_f).sum(dim=0)
+        if grad_table is not None:
+            grad_table = torch.view_as_real(grad_table) if rows.complex else grad_table.view(-1, num_features)
+        if grad_pos is not None:
+            grad_pos = grad_pos.t() * ctx.saved_tensors[4]
+        return grad_pos, grad_table, None, None, None
 
 
 def hash_grid_encode(
@@ -231,6 +356,7 @@ def hash_grid_encode(
     table: Float[Tensor, "rows f"],
     level_params: Int[Tensor, "num_levels 6"],
     num_dense: int,
+    grad_storage: Optional[TableGradStorage] = None,
 ) -> Float[Tensor, "*bs num_levels_times_f"]:
     """Functional core of :class:`HashEncoding` (exposed for tests, e.g. float64 ``gradcheck``).
 
@@ -239,10 +365,11 @@ def hash_grid_encode(
         table: ``(num_levels * T, f)`` feature table.
         level_params: Per-level constants from :func:`make_level_params`, on the table's device.
         num_dense: Number of leading dense (collision-free) levels, from :func:`make_level_params`.
+        grad_storage: Memory to recycle for the table gradient (see :class:`TableGradStorage`).
     """
     batch_shape = positions.shape[:-1]
     flat_pos = positions.reshape(-1, 3).to(table.dtype)
-    out = _HashGridFunction.apply(flat_pos, table, level_params, num_dense)
+    out = _HashGridFunction.apply(flat_pos, table, level_params, num_dense, grad_storage)
     return out.reshape(*batch_shape, level_params.shape[0] * table.shape[1])
 
 
@@ -293,6 +420,7 @@ class HashEncoding(Encoding):
 
         table = torch.rand(self.hash_table_size * num_levels, features_per_level) * 2 - 1
         self.hash_table = nn.Parameter(table * hash_init_scale)
+        self.grad_storage = TableGradStorage()
 
     def get_out_dim(self) -> int:
         return self.num_levels * self.features_per_level
@@ -300,4 +428,4 @@ class HashEncoding(Encoding):
     def forward(self, in_tensor: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs output_dim"]:
         """Encode positions in ``[0, 1]^3`` (clamped); the output has the table's dtype (fp32)."""
         assert in_tensor.shape[-1] == 3
-        return hash_grid_encode(in_tensor, self.hash_table, self.level_params, self.num_dense_levels)
+        return hash_grid_encode(in_tensor, self.hash_table, self.level_params, self.num_dense_levels, self.grad_storage)

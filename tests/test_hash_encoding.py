@@ -146,7 +146,7 @@ def test_dense_levels_are_collision_free_and_hashed_levels_hash():
     for level, n in enumerate(res):
         grid = torch.stack(torch.meshgrid(*[torch.arange(n + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
         # Row of each lattice vertex: corner 0 of its cell, or corner 7 for the vertices on the far faces.
-        index, _, _ = _corners(grid.double() / n, params[level : level + 1], int(level < num_dense))
+        index, _ = _corners(grid.double() / n, params[level : level + 1], int(level < num_dense))
         lower = torch.clamp(grid, max=n - 1)
         corner = ((grid - lower) * torch.tensor([4, 2, 1])).sum(-1)
         rows = index[0].gather(0, corner[None]).squeeze(0).long()
@@ -204,7 +204,7 @@ def test_two_features_without_complex_fast_path(monkeypatch):
     enc(x).square().sum().backward()
     fast = (enc(x.detach()), enc.hash_table.grad.clone(), x.grad.clone())
     enc.hash_table.grad, x.grad = None, None
-    monkeypatch.setattr(he, "_pairs_as_complex", lambda t: False)
+    monkeypatch.setattr(he, "_use_complex", lambda t: False)
     enc(x).square().sum().backward()
     for a, b in zip(fast, (enc(x.detach()), enc.hash_table.grad, x.grad)):
         torch.testing.assert_close(a, b)
