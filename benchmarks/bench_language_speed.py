@@ -1,12 +1,16 @@
 """What the language field costs: training s/step with vs without it, and a relevancy render with scale search.
 
-``python -m benchmarks.bench_language_speed [--rays 1024] [--steps 20] [--warmup 5] [--threads 1] [--output out.json]``
+``python -m benchmarks.bench_language_speed [--rays 1024] [--steps 20] [--warmup 5] [--threads 1] [--all-samples]
+[--no-render] [--output out.json]``
 
-One simulated Mugs capture; two ``lerftogo-cpu`` trainers on it at the same rays per batch, one with
-the oracle language field (``oracle-clip`` + ``oracle-dino``, supervised from step 0) and one
-geometry-only. Both run the full geometry loss (the model's step is set past the staged schedule, so
-depth ranking is on) and their iterations are interleaved after a warm-up, so machine noise hits both
-alike; the table gives the median seconds per step and the ratio. Then the language model renders one
+One simulated Mugs capture; ``lerftogo-cpu`` trainers on it at the same rays per batch: one with the
+oracle language field (``oracle-clip`` + ``oracle-dino``, supervised from step 0) as the profile sets
+it up (``language_samples_per_ray`` highest-weight samples per ray, ``language_rays_per_batch`` rays),
+one geometry-only and, with ``--all-samples``, one whose language field runs on every sample of every
+ray (the behaviour before those two settings existed). All run the full geometry loss (the model's step
+is set past the staged schedule, so depth ranking is on) and their iterations are interleaved after a
+warm-up, so machine noise hits all alike; the table gives the median seconds per step and the ratios.
+Then (unless ``--no-render``) the language model renders one
 ``--render-width`` x ``--render-height`` view (a training camera, intrinsics rescaled) without a query
 and with ``set_positives([--query])``, which adds the CLIP head at every scale of
 ``query_scales_m`` and the scale search (best scale per phrase over the view). Feature extraction is
@@ -40,11 +44,17 @@ def _timed(fn: Callable[[], object], device: str) -> float:
     return time.perf_counter() - t0
 
 
-def _trainer(request):
+ALL_SAMPLES = "with language, all samples"
+
+
+def _trainer(request, all_samples: bool = False):
     from lerftogo_method.training import trainer_config
 
     config = trainer_config(request)
     config.logging.local_writer.enable = False
+    if all_samples:
+        config.pipeline.model.language_samples_per_ray = 0
+        config.pipeline.datamanager.language_rays_per_batch = None
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     return trainer
@@ -82,6 +92,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--all-samples", action="store_true",
+                        help="also time a language trainer on every sample of every ray (the former behaviour)")
+    parser.add_argument("--no-render", action="store_true", help="skip the relevancy render")
     parser.add_argument("--output", type=Path, default=None, help="also write the results as JSON here")
     args = parser.parse_args()
     if min(args.rays, args.steps, args.width, args.frames, args.render_width, args.render_height, args.render_repeats) <= 0 or args.warmup < 0:
@@ -106,10 +119,14 @@ def main() -> None:
                       language_start=0, device=args.device)
         trainers = {}
         try:
-            for name, extractors in (("with language", "profile"), ("geometry only", None)):
+            kinds = [("with language", "profile"), ("geometry only", None)]
+            if args.all_samples:
+                kinds.append((ALL_SAMPLES, "profile"))
+            for name, extractors in kinds:
                 CONSOLE.print(f"setting up the {name} trainer")
                 trainers[name] = _trainer(TrainingRequest(**common, clip_extractor=extractors, dino_extractor=extractors,
-                                                          timestamp=name.replace(" ", "-")))
+                                                          timestamp=name.replace(" ", "-").replace(",", "")),
+                                          all_samples=name == ALL_SAMPLES)
             assert trainers["with language"].pipeline.model.language_field is not None
             assert trainers["geometry only"].pipeline.model.language_field is None
 
@@ -124,55 +141,74 @@ def main() -> None:
                         times[name].append(dt)
 
             model = trainers["with language"].pipeline.model
-            model.eval()
-            cameras = trainers["with language"].pipeline.datamanager.train_dataset.cameras
-            camera = _camera_at(cameras, 0, args.render_width, args.render_height).to(model.device)
-            CONSOLE.print(f"rendering {args.render_width}x{args.render_height}: without a query, then {args.query!r}")
-            model.set_positives([])
-            plain = [_timed(lambda: model.get_outputs_for_camera(camera), args.device) for _ in range(args.render_repeats)]
-            encode_s = _timed(lambda: model.set_positives([args.query]), args.device)
-            outputs: Dict[str, torch.Tensor] = {}
-
-            def render_query() -> None:
-                outputs.update(model.get_outputs_for_camera(camera))
-
-            queried = [_timed(render_query, args.device) for _ in range(args.render_repeats)]
-            assert outputs["relevancy_0"].shape == (args.render_height, args.render_width, 1)
-            chosen = model.chosen_scales[args.query]
+            settings = {"language_samples_per_ray": model.config.language_samples_per_ray,
+                        "language_rays_per_batch": trainers["with language"].pipeline.datamanager.config.language_rays_per_batch}
+            render = None if args.no_render else _render(model, trainers["with language"], args)
         finally:
             writer.EVENT_WRITERS.clear()
             writer.EVENT_STORAGE.clear()
 
     step_s = {name: statistics.median(v) for name, v in times.items()}
     ratio = step_s["with language"] / step_s["geometry only"]
-    scales = list(model.config.query_scales_m)
-    render_plain, render_query_s = statistics.median(plain), statistics.median(queried)
-    results = {
+    results: Dict = {
         "device": args.device, "threads": torch.get_num_threads(), "rays_per_batch": args.rays,
         "timed_steps": args.steps, "warmup_steps": args.warmup,
         "capture": {"frames": args.frames, "width": args.width, "height": args.width * 9 // 16},
+        "language_settings": settings,
         "step_s": {"with_language": step_s["with language"], "geometry_only": step_s["geometry only"]},
         "step_ratio_language_over_geometry": ratio,
-        "render": {"width": args.render_width, "height": args.render_height, "query": args.query,
-                   "num_scales": len(scales), "scale_range_m": [min(scales), max(scales)], "chosen_scale_m": chosen,
-                   "query_samples_per_ray": model.config.query_samples_per_ray,
-                   "text_encode_s": encode_s, "without_query_s": render_plain, "with_query_s": render_query_s},
     }
+    if ALL_SAMPLES in step_s:
+        results["step_s"]["with_language_all_samples"] = step_s[ALL_SAMPLES]
+        results["step_ratio_all_samples_over_geometry"] = step_s[ALL_SAMPLES] / step_s["geometry only"]
+    if render is not None:
+        results["render"] = render
 
     table = Table(title=f"language field cost ({args.device}, {torch.get_num_threads()} threads, {args.rays} rays/step)")
     table.add_column("measure")
     table.add_column("value", justify="right")
     table.add_row("train s/step, geometry only", f"{step_s['geometry only']:.3f}")
-    table.add_row("train s/step, with language", f"{step_s['with language']:.3f}")
+    table.add_row(f"train s/step, with language ({settings['language_samples_per_ray'] or 'all'} samples/ray, "
+                  f"{settings['language_rays_per_batch'] or 'all'} rays)", f"{step_s['with language']:.3f}")
     table.add_row("ratio with / without", f"{ratio:.2f}x")
-    table.add_row(f"render {args.render_width}x{args.render_height} s, no query", f"{render_plain:.2f}")
-    table.add_row(f"render {args.render_width}x{args.render_height} s, {args.query!r} ({len(scales)} scales)", f"{render_query_s:.2f}")
-    table.add_row("text encoding s (query + negatives)", f"{encode_s:.3f}")
-    table.add_row("chosen scale", f"{chosen * 100:.0f} cm")
+    if ALL_SAMPLES in step_s:
+        table.add_row("train s/step, with language on all samples of all rays", f"{step_s[ALL_SAMPLES]:.3f}")
+        table.add_row("ratio all samples / without", f"{results['step_ratio_all_samples_over_geometry']:.2f}x")
+    if render is not None:
+        table.add_row(f"render {args.render_width}x{args.render_height} s, no query", f"{render['without_query_s']:.2f}")
+        table.add_row(f"render {args.render_width}x{args.render_height} s, {args.query!r} ({render['num_scales']} scales)",
+                      f"{render['with_query_s']:.2f}")
+        table.add_row("text encoding s (query + negatives)", f"{render['text_encode_s']:.3f}")
+        table.add_row("chosen scale", f"{render['chosen_scale_m'] * 100:.0f} cm")
     CONSOLE.print(table)
     if args.output is not None:
         _write_json(args.output, results)
         CONSOLE.print(f"wrote {args.output}")
+
+
+def _render(model, trainer, args) -> Dict:
+    """One view without a query and with ``set_positives([query])`` (CLIP head at every query scale)."""
+    from nerfstudio.utils.rich_utils import CONSOLE
+
+    model.eval()
+    cameras = trainer.pipeline.datamanager.train_dataset.cameras
+    camera = _camera_at(cameras, 0, args.render_width, args.render_height).to(model.device)
+    CONSOLE.print(f"rendering {args.render_width}x{args.render_height}: without a query, then {args.query!r}")
+    model.set_positives([])
+    plain = [_timed(lambda: model.get_outputs_for_camera(camera), args.device) for _ in range(args.render_repeats)]
+    encode_s = _timed(lambda: model.set_positives([args.query]), args.device)
+    outputs: Dict[str, torch.Tensor] = {}
+
+    def render_query() -> None:
+        outputs.update(model.get_outputs_for_camera(camera))
+
+    queried = [_timed(render_query, args.device) for _ in range(args.render_repeats)]
+    assert outputs["relevancy_0"].shape == (args.render_height, args.render_width, 1)
+    scales = list(model.config.query_scales_m)
+    return {"width": args.render_width, "height": args.render_height, "query": args.query,
+            "num_scales": len(scales), "scale_range_m": [min(scales), max(scales)],
+            "chosen_scale_m": model.chosen_scales[args.query], "query_samples_per_ray": model.config.query_samples_per_ray,
+            "text_encode_s": encode_s, "without_query_s": statistics.median(plain), "with_query_s": statistics.median(queried)}
 
 
 if __name__ == "__main__":

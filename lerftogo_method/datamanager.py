@@ -20,7 +20,7 @@ from torch import Tensor
 
 from lerftogo_method.dataparser import LerfTogoDataParserConfig
 from lerftogo_method.depth_ranking import DepthRankingPixelSamplerConfig
-from lerftogo_method.lerftogo_model import CLIP_EMBED_DIM, CLIP_TEXT_ENCODER
+from lerftogo_method.lerftogo_model import CLIP_EMBED_DIM, CLIP_TEXT_ENCODER, LANGUAGE_RAY
 from lerftogo_method.features import (DatasetFeatures, FeatureExtractionOptions, extract_dataset_features, make_clip_extractor,
                                       pixel_centers, sample_patch_grid)
 from lerftogo_method.mono_depth import MonoDepthConfig, compute_mono_depths
@@ -59,8 +59,10 @@ class LerfTogoDataManagerConfig(VanillaDataManagerConfig):
     """DINO extractor (``dino``, ``oracle-dino``); used only with a CLIP extractor."""
     feature_options: FeatureExtractionOptions = field(default_factory=lambda: FeatureExtractionOptions(progress=False))
     """Options of both extractors and of the DINO PCA."""
-
-
+    language_rays_per_batch: Optional[int] = None
+    """Rays of each training batch that get CLIP/DINO targets (the batch's last ones, uniformly drawn pixels
+    after the depth-ranking patches); None = every ray. Language never moves geometry, so this only trades
+    language supervision per step for speed."""
 
 
 class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
@@ -151,10 +153,20 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
     def next_train(self, step: int):
         ray_bundle, batch = super().next_train(step)
         if self.features is not None:
-            targets = self.language_targets(batch["indices"])
-            angle = targets.pop("clip_crop_angle").to(ray_bundle.origins.device)
+            n = batch["indices"].shape[0]
+            k = self.config.language_rays_per_batch
+            subset = k is not None and 0 <= k < n
+            first = n - k if subset else 0
+            targets = self.language_targets(batch["indices"][first:])
+            device = ray_bundle.origins.device
+            angle = torch.zeros((n, 1), device=device)
+            angle[first:] = targets.pop("clip_crop_angle").to(device)
             if ray_bundle.metadata is None:
                 ray_bundle.metadata = {}
             ray_bundle.metadata["clip_crop_angle"] = angle
+            if subset:
+                chosen = torch.zeros((n, 1), dtype=torch.bool, device=device)
+                chosen[first:] = True
+                ray_bundle.metadata[LANGUAGE_RAY] = chosen
             batch.update(targets)
         return ray_bundle, batch

@@ -13,7 +13,7 @@ detached, so language supervision never moves geometry (LERF).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import torch
 from jaxtyping import Float
@@ -74,6 +74,18 @@ class LanguageField(nn.Module):
 
     def dino(self, features: Float[Tensor, "*bs F"]) -> Float[Tensor, "*bs 128"]:
         return self.dino_net(features.view(-1, features.shape[-1])).view(*features.shape[:-1], -1)
+
+
+def top_weight_samples(k: int, weights: Float[Tensor, "*rays S 1"], *per_sample: Tensor) -> Tuple[Tensor, ...]:
+    """Each ray's ``k`` highest-weight samples: ``weights`` and every ``[*rays, S, C]`` tensor gathered alike.
+
+    The language field only ever renders weighted sums along a ray, and a ray's weight concentrates on a
+    few samples near its surface, so the rest contribute little; ``k = 0`` (or ``k >= S``) keeps all.
+    """
+    if not k or k >= weights.shape[-2]:
+        return (weights, *per_sample)
+    top = torch.topk(weights[..., 0], k, dim=-1).indices[..., None]  # [*rays, k, 1]
+    return tuple(torch.gather(t, -2, top.expand(*top.shape[:-1], t.shape[-1])) for t in (weights, *per_sample))
 
 
 def render_clip(weights: Float[Tensor, "*rays S 1"], clip: Float[Tensor, "*rays S D"]) -> Float[Tensor, "*rays D"]:

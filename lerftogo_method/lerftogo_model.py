@@ -30,7 +30,8 @@ from torch import Tensor, nn
 
 from lerftogo_method.dataparser import SCENE_UNITS_PER_METRE
 from lerftogo_method.depth_ranking import depth_ranking_loss
-from lerftogo_method.language_field import LanguageField, LanguageFieldConfig, render_clip, render_features
+from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, render_clip, render_features,
+                                            top_weight_samples)
 from lerftogo_method.relevancy import CANONICAL_NEGATIVES, ScaleSearchResult, relevancy, scale_search
 from lerftogo_method.gradient_scaling import scale_gradients_by_distance
 from lerftogo_method.hash_encoding import HashEncoding
@@ -41,6 +42,8 @@ from lerftogo_method.viewer_query import StableDinoPca, ViewerQuery
 LARGE_HEAD_WIDTH = 128
 CLIP_EMBED_DIM = "clip_embed_dim"  # metadata keys written by LerfTogoDataManager
 CLIP_TEXT_ENCODER = "clip_text_encoder"
+LANGUAGE_RAY = "language_ray"
+"""Ray-bundle metadata (``[*rays, 1]``, bool): the rays whose batch carries language targets (all when absent)."""
 DEFAULT_QUERY_SCALES_M: Tuple[float, ...] = tuple(round(0.01 + i * 0.01, 3) for i in range(30))
 """LERF-style scale search grid: 1 cm to 30 cm."""
 
@@ -93,6 +96,8 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     """Physical scales (metres) searched for a query's relevancy."""
     query_samples_per_ray: int = 8
     """At query time the CLIP head runs on each ray's this many highest-weight samples only (0 = all)."""
+    language_samples_per_ray: int = 8
+    """In training, the language field runs on each ray's this many highest-weight samples only (0 = all)."""
 
 
 class LerfTogoModel(NerfactoModel):
@@ -187,11 +192,17 @@ class LerfTogoModel(NerfactoModel):
         outputs: Dict[str, Tensor] = {}
         meta = ray_bundle.metadata or {}
         if self.training:
+            dist = ((ray_samples.frustums.starts + ray_samples.frustums.ends) / 2).detach()
+            angle = meta.get("clip_crop_angle")
+            if LANGUAGE_RAY in meta:  # the datamanager supervises a subset of the batch's rays
+                rows = meta[LANGUAGE_RAY][..., 0].nonzero()[:, 0]
+                weights, positions, dist = weights[rows], positions[rows], dist[rows]
+                angle = None if angle is None else angle[rows]
+            weights, positions, dist = top_weight_samples(self.config.language_samples_per_ray, weights, positions, dist)
             feats = lf.grid_features(positions)
             outputs["dino"] = render_features(weights, lf.dino(feats))
-            if "clip_crop_angle" in meta:
-                dist = ((ray_samples.frustums.starts + ray_samples.frustums.ends) / 2).detach()
-                scale_m = meta["clip_crop_angle"][..., None, :] * dist / self.scene_units_per_metre
+            if angle is not None:
+                scale_m = angle[..., None, :] * dist / self.scene_units_per_metre
                 outputs["clip"] = render_clip(weights, lf.clip(feats, scale_m))
             return outputs
         k = self.config.query_samples_per_ray

@@ -69,15 +69,25 @@ def test_shape_dtype_and_out_dim():
     assert level_resolutions(16, 16, 2048)[-1] == 2048 and level_resolutions(1, 16, 2048) == [16]
 
 
+def _small_chunks(monkeypatch, points: int) -> None:
+    """Process points in chunks of ``points`` (CPU chunks are normally thousands of points)."""
+    import lerftogo_method.hash_encoding as he
+
+    monkeypatch.setattr(he, "_chunk_points", lambda n, num_levels, device: points)
+
+
+@pytest.mark.parametrize("chunk", [None, 16])  # one chunk, or 5 chunks with a partial last one
 @pytest.mark.parametrize("features", [2, 3])  # 2 takes the complex-scatter path, 3 the flat scatter
-def test_matches_reference_values_and_gradients(features):
+def test_matches_reference_values_and_gradients(features, chunk, monkeypatch):
+    if chunk:
+        _small_chunks(monkeypatch, chunk)
     gen = torch.Generator().manual_seed(0)
     enc = HashEncoding(**SMALL, features_per_level=features)
     assert enc.num_dense_levels == 1
     with torch.no_grad():
         enc.hash_table.normal_(generator=gen)
-    x = torch.rand(64, 3, generator=gen).requires_grad_(True)
-    upstream = torch.randn(64, enc.get_out_dim(), generator=gen)
+    x = torch.rand(70, 3, generator=gen).requires_grad_(True)
+    upstream = torch.randn(70, enc.get_out_dim(), generator=gen)
 
     out = enc(x)
     (out * upstream).sum().backward()
@@ -91,8 +101,11 @@ def test_matches_reference_values_and_gradients(features):
     torch.testing.assert_close(x.grad, x_ref.grad, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("chunk", [None, 2])
 @pytest.mark.parametrize("features", [2, 3])
-def test_gradcheck_float64(features):
+def test_gradcheck_float64(features, chunk, monkeypatch):
+    if chunk:
+        _small_chunks(monkeypatch, chunk)
     gen = torch.Generator().manual_seed(1)
     cfg = dict(num_levels=2, min_res=2, max_res=8, log2_hashmap_size=6)  # N = 2 (dense), 8 (hashed)
     res = level_resolutions(cfg["num_levels"], cfg["min_res"], cfg["max_res"])
@@ -238,3 +251,50 @@ def test_matches_nerfstudio_layout():
     HashEncoding(num_levels=2, log2_hashmap_size=8, implementation="tcnn", interpolation="Linear")
     with pytest.raises(ValueError):
         HashEncoding(num_levels=2, log2_hashmap_size=8, interpolation="Smoothstep")
+
+
+def test_corner_weights_are_trilinear():
+    x = torch.rand(50, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    params, num_dense = make_level_params(level_resolutions(3, 4, 16), 10)
+    _, w = _corners(x, params, num_dense)
+    torch.testing.assert_close(w.sum(dim=1), torch.ones(3, 50, dtype=torch.float64))
+    frac = x.t()[None] * params[:, 0, None, None].double()
+    frac = frac - torch.minimum(frac.floor(), params[:, 0, None, None].double() - 1)
+    for c in range(8):  # corner c = 4 a + 2 b + d: product of frac (offset 1) or 1 - frac (offset 0) per axis
+        bits = ((c >> 2) & 1, (c >> 1) & 1, c & 1)
+        expected = torch.ones(3, 50, dtype=torch.float64)
+        for axis, bit in enumerate(bits):
+            expected = expected * (frac[:, axis] if bit else 1 - frac[:, axis])
+        torch.testing.assert_close(w[:, c], expected)
+
+
+def _grad_of(enc: HashEncoding, x: torch.Tensor, upstream: torch.Tensor) -> torch.Tensor:
+    enc.hash_table.grad = None
+    (enc(x) * upstream).sum().backward()
+    return enc.hash_table.grad
+
+
+def test_table_gradient_storage_is_recycled_only_when_free():
+    enc = HashEncoding(**SMALL)
+    gen = torch.Generator().manual_seed(7)
+    x1, x2 = torch.rand(40, 3, generator=gen), torch.rand(40, 3, generator=gen)
+    up1, up2 = torch.randn(40, enc.get_out_dim(), generator=gen), torch.randn(40, enc.get_out_dim(), generator=gen)
+    fresh = HashEncoding(**SMALL)  # the same table in a second encoding: the reference gradients
+    fresh.load_state_dict(enc.state_dict())
+
+    g1 = _grad_of(enc, x1, up1)
+    ptr = g1.data_ptr()
+    del g1
+    g2 = _grad_of(enc, x2, up2)  # the optimizer dropped the last gradient: its memory comes back, zeroed
+    assert g2.data_ptr() == ptr
+    torch.testing.assert_close(g2, _grad_of(fresh, x2, up2))
+
+    kept = enc.hash_table.grad.view(-1)  # someone still holds (a view of) the gradient: never overwritten
+    kept_values = kept.clone()
+    g3 = _grad_of(enc, x1, up1)
+    assert g3.data_ptr() != ptr and torch.equal(kept, kept_values)
+    torch.testing.assert_close(g3, _grad_of(fresh, x1, up1))
+
+    # Without zero_grad the second backward accumulates onto the first, as for any parameter.
+    enc(x2).mul(up2).sum().backward()
+    torch.testing.assert_close(enc.hash_table.grad, _grad_of(fresh, x1, up1) + _grad_of(fresh, x2, up2))

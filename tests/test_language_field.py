@@ -1,6 +1,7 @@
 import torch
 
-from lerftogo_method.language_field import LanguageField, LanguageFieldConfig, render_clip, render_features
+from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, render_clip, render_features,
+                                            top_weight_samples)
 
 
 def _field(clip_dim=24):
@@ -35,3 +36,20 @@ def test_rendering_and_gradients_reach_the_language_grid_only():
     (clip.sum() + dino.sum()).backward()
     assert field.encoding.hash_table.grad is not None and field.encoding.hash_table.grad.abs().sum() > 0
     assert density_weights.grad is None  # language supervision never moves geometry
+
+
+def test_top_weight_samples_keeps_each_rays_heaviest_samples():
+    weights = torch.tensor([[0.125, 0.5, 0.0, 0.25], [0.0, 0.0, 0.75, 0.0625]])[..., None]  # 2 rays, 4 samples
+    positions = torch.arange(2 * 4 * 3, dtype=torch.float32).view(2, 4, 3)
+    dist = torch.arange(8, dtype=torch.float32).view(2, 4, 1)
+    w, p, d = top_weight_samples(2, weights, positions, dist)
+    assert w.shape == (2, 2, 1) and p.shape == (2, 2, 3) and d.shape == (2, 2, 1)
+    assert sorted(w[0, :, 0].tolist()) == [0.25, 0.5] and sorted(w[1, :, 0].tolist()) == [0.0625, 0.75]
+    for ray in range(2):  # positions and distances travel with their weights
+        for j in range(2):
+            sample = int((weights[ray, :, 0] == w[ray, j, 0]).nonzero()[0])
+            assert torch.equal(p[ray, j], positions[ray, sample]) and d[ray, j, 0] == dist[ray, sample, 0]
+    # k = 0 or k >= samples keeps everything, untouched.
+    for k in (0, 4, 9):
+        kept = top_weight_samples(k, weights, positions)
+        assert kept[0] is weights and kept[1] is positions

@@ -5,32 +5,46 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import pytest
 import torch
 
 
-def _datamanager(capture: Path, rays: int = 256):
+def _datamanager(capture: Path, rays: int = 256, language_rays: Optional[int] = None):
     from lerftogo_method.lerftogo_config import lerftogo_cpu_config  # before nerfstudio.utils.writer (import cycle)
 
     config = lerftogo_cpu_config()
     dm_config = config.pipeline.datamanager
     dm_config.data = capture
     dm_config.train_num_rays_per_batch = rays
+    dm_config.language_rays_per_batch = language_rays
     return config, dm_config.setup(device="cpu", test_mode="val")
 
 
-def test_batch_carries_language_targets_and_crop_angle(mugs_capture: Path):
+@pytest.mark.parametrize("language_rays", [None, 100])
+def test_batch_carries_language_targets_and_crop_angle(mugs_capture: Path, language_rays):
+    from lerftogo_method.lerftogo_model import LANGUAGE_RAY
+
     torch.set_num_threads(1)
-    _, dm = _datamanager(mugs_capture)
+    _, dm = _datamanager(mugs_capture, language_rays=language_rays)
     ray_bundle, batch = dm.next_train(0)
     n = batch["indices"].shape[0]
-    assert batch["clip"].shape == (n, 384)
-    assert torch.allclose(batch["clip"].norm(dim=-1), torch.ones(n), atol=1e-3)
-    assert batch["dino"].shape == (n, 128)
+    k = n if language_rays is None else language_rays
+    assert batch["clip"].shape == (k, 384)
+    assert torch.allclose(batch["clip"].norm(dim=-1), torch.ones(k), atol=1e-3)
+    assert batch["dino"].shape == (k, 128)
     angle = ray_bundle.metadata["clip_crop_angle"]
     assert angle.shape == (n, 1)
+    if language_rays is None:
+        assert LANGUAGE_RAY not in ray_bundle.metadata
+    else:  # the batch's last rays (uniform pixels, after the depth-ranking patches) are the supervised ones
+        chosen = ray_bundle.metadata[LANGUAGE_RAY][:, 0]
+        assert chosen.dtype == torch.bool and int(chosen.sum()) == k and bool(chosen[n - k:].all())
+        assert (angle[~chosen] == 0).all()
+        angle = angle[chosen]
+        assert n - k >= dm.train_pixel_sampler.num_patch_rays
     lo, hi = dm.crop_range_px
     fy = float(dm.train_dataset.cameras.fy[0])
     assert float(angle.min()) >= lo / fy - 1e-6 and float(angle.max()) <= hi / fy + 1e-6
@@ -41,9 +55,10 @@ def test_batch_carries_language_targets_and_crop_angle(mugs_capture: Path):
     assert text.shape == (2, 384)
 
 
-def test_model_renders_and_supervises_language(mugs_capture: Path):
+@pytest.mark.parametrize("language_rays", [None, 24])
+def test_model_renders_and_supervises_language(mugs_capture: Path, language_rays):
     torch.set_num_threads(1)
-    config, dm = _datamanager(mugs_capture, rays=64)
+    config, dm = _datamanager(mugs_capture, rays=64, language_rays=language_rays)
     model = config.pipeline.model.setup(scene_box=dm.train_dataset.scene_box, num_train_data=len(dm.train_dataset),
                                         metadata=dm.train_dataset.metadata, device="cpu")
     assert model.language_field is not None and "language" in model.get_param_groups()
