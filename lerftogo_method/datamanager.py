@@ -72,6 +72,7 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
                  test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0, **kwargs) -> None:
         self.features: Optional[DatasetFeatures] = None
         self._text_encoder = None
+        self._crop_generator: Optional[torch.Generator] = None
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank, **kwargs)
         if self.language_enabled:
             meta = self.train_dataset.metadata
@@ -132,6 +133,10 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
         self.dino_maps = self.features.dino_stack(self.device) if self.features.dino else None
         sizes = self.clip_geometry.crop_sizes
         self.crop_range_px = (float(sizes.min()), float(sizes.max()))
+        # Crop sizes come from their own generator (seeded from the global one), so how many rays get language
+        # targets never changes the random stream that draws the geometry's ray batches.
+        self._crop_generator = torch.Generator(device=self.clip_packed.table.device)
+        self._crop_generator.manual_seed(int(torch.randint(0, 2**62, (1,))))
         self.train_dataset.metadata[CLIP_EMBED_DIM] = int(self.features.embed_dim)
 
     def language_targets(self, indices: Tensor) -> Dict[str, Tensor]:
@@ -141,7 +146,7 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
         cams, ys, xs = indices[:, 0].long(), indices[:, 1], indices[:, 2]
         n = indices.shape[0]
         lo, hi = self.crop_range_px
-        crop_px = lo + (hi - lo) * torch.rand(n, device=self.clip_packed.table.device)
+        crop_px = lo + (hi - lo) * torch.rand(n, device=self.clip_packed.table.device, generator=self._crop_generator)
         pixels = pixel_centers(ys.to(crop_px.device), xs.to(crop_px.device))
         out = {"clip": self.clip_geometry.interpolate(self.clip_packed, pixels, crop_px, image_indices=cams)}
         if self.dino_maps is not None:

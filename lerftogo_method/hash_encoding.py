@@ -2,10 +2,21 @@
 
 nerfstudio's torch fallback (``HashEncoding(implementation="torch")``) indexes the table eight times per
 call; autograd then builds eight dense zero gradients of the whole table and scatters into each of them.
-Here one autograd ``Function`` computes every level's eight corner indices and trilinear weights in one
-pass vectorised over points, levels and corners, gathers once from the table and, in backward,
-accumulates the table gradient with a single ``index_add_``/``scatter_add_`` into a single zero tensor.
-The gradient w.r.t. the positions is computed analytically, and only when the positions require grad.
+Here one autograd ``Function`` does the least memory traffic eager torch allows:
+
+* rows of two features are complex numbers, so the gather, the blend and the scatter move one scalar
+  per corner (no broadcasting over a trailing axis of size two);
+* on CPU the points go through in chunks sized so that every temporary stays in the L2 cache and is
+  recycled by the allocator (fresh multi-MiB temporaries cost page faults); on CUDA in one chunk;
+* per chunk: the eight corner rows of every level from per-axis terms (int32 where it fits), one gather,
+  and the trilinear blend as three lerps (z, then y, then x) instead of eight weighted products;
+* the corner rows and per-axis fractions are saved, so the backward only splits the incoming gradient
+  axis by axis into the eight corner shares and scatters them with one ``index_add_`` per chunk into a
+  single table gradient, whose memory is recycled across steps on CPU (:class:`TableGradStorage`);
+* the gradient w.r.t. the positions is computed analytically, and only when the positions require grad.
+
+``torch.compile`` of this encoding was measured on CPU (``benchmarks/bench_hash_encoding.py --compile``):
+about a minute of warm-up and a slower step than eager, so it is not used.
 
 Conventions (per level ``l`` with resolution ``N_l``):
 
