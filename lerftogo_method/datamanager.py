@@ -73,6 +73,8 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
         self.features: Optional[DatasetFeatures] = None
         self._text_encoder = None
         self._crop_generator: Optional[torch.Generator] = None
+        if config.language_rays_per_batch is not None and config.language_rays_per_batch < 1:
+            raise ValueError(f"language_rays_per_batch must be at least 1 (or None for every ray), not {config.language_rays_per_batch}")
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank, **kwargs)
         if self.language_enabled:
             meta = self.train_dataset.metadata
@@ -160,7 +162,7 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
         if self.features is not None:
             n = batch["indices"].shape[0]
             k = self.config.language_rays_per_batch
-            subset = k is not None and 0 <= k < n
+            subset = k is not None and k < n
             first = n - k if subset else 0
             targets = self.language_targets(batch["indices"][first:])
             device = ray_bundle.origins.device

@@ -152,3 +152,10 @@ def test_trained_relevancy_finds_handles(mugs_query_view):
     top = torch.topk(handle, 20).indices.numpy()
     on_handle = np.isin(part.reshape(-1)[top], list(handle_parts)).mean()
     assert on_handle > 0.5, (on_handle, model.chosen_scales)
+
+
+def test_language_ray_count_must_be_positive():
+    from lerftogo_method.datamanager import LerfTogoDataManagerConfig
+
+    with pytest.raises(ValueError, match="language_rays_per_batch"):
+        LerfTogoDataManagerConfig(language_rays_per_batch=0).setup(device="cpu")
