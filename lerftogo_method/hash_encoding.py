@@ -277,6 +277,37 @@ class TableGradStorage:
         return grad
 
 
+def _encode(
+    positions: Float[Tensor, "n 3"],
+    table: Float[Tensor, "rows f"],
+    level_params: Int[Tensor, "num_levels 6"],
+    num_dense: int,
+    keep: bool,
+) -> Tuple[Float[Tensor, "n num_levels f"], Optional[Tensor], Optional[Tensor]]:
+    """The forward, chunk by chunk; with ``keep``, also every chunk's corner rows and per-axis fractions
+    (one block per chunk, in chunk order), which the backward needs."""
+    n = positions.shape[0]
+    num_levels = level_params.shape[0]
+    rows = _Rows(table)
+    p = _unit_positions(positions)
+    res_f = level_params[:, _RES].to(p.dtype)[:, None, None]
+    out = torch.empty((n, num_levels, *rows.feat), dtype=rows.values.dtype, device=table.device)
+    index_all = frac_all = None
+    if keep:
+        index_all = torch.empty(num_levels * 8 * n, dtype=level_params.dtype, device=table.device)
+        frac_all = torch.empty(num_levels * 3 * n, dtype=p.dtype, device=table.device)
+    step = _chunk_points(n, num_levels, table.device)
+    for s in range(0, n, step):
+        m = min(step, n - s)
+        lower, frac = _cells(p[:, s : s + m], res_f, level_params)
+        block = None if index_all is None else index_all[num_levels * 8 * s : num_levels * 8 * (s + m)]
+        index = _corner_index(lower, level_params, num_dense, out=block)
+        if frac_all is not None:
+            frac_all[num_levels * 3 * s : num_levels * 3 * (s + m)].view(num_levels, 3, m).copy_(frac)
+        out[s : s + m] = _blend(rows.gather(index), rows.weights(frac)).transpose(0, 1)
+    return (torch.view_as_real(out) if rows.complex else out), index_all, frac_all
+
+
 class _HashGridFunction(torch.autograd.Function):
     """Chunked gather + trilinear blend; backward scatters the saved corners' shares into one gradient."""
 
@@ -289,24 +320,7 @@ class _HashGridFunction(torch.autograd.Function):
         num_dense: int,
         grad_storage: Optional[TableGradStorage],
     ) -> Float[Tensor, "n num_levels f"]:
-        n = positions.shape[0]
-        num_levels = level_params.shape[0]
-        rows = _Rows(table)
-        p = _unit_positions(positions)
-        res_f = level_params[:, _RES].to(p.dtype)[:, None, None]
-        out = torch.empty((n, num_levels, *rows.feat), dtype=rows.values.dtype, device=table.device)
-        # Saved for backward, chunk after chunk in one block each: corner rows and per-axis fractions.
-        index_all = torch.empty(num_levels * 8 * n, dtype=level_params.dtype, device=table.device)
-        frac_all = torch.empty(num_levels * 3 * n, dtype=p.dtype, device=table.device)
-        step = _chunk_points(n, num_levels, table.device)
-        for s in range(0, n, step):
-            m = min(step, n - s)
-            lower, frac = _cells(p[:, s : s + m], res_f, level_params)
-            index = _corner_index(lower, level_params, num_dense, out=index_all[num_levels * 8 * s : num_levels * 8 * (s + m)])
-            frac_all[num_levels * 3 * s : num_levels * 3 * (s + m)].view(num_levels, 3, m).copy_(frac)
-            out[s : s + m] = _blend(rows.gather(index), rows.weights(frac)).transpose(0, 1)
-
-        ctx.num_rows = table.shape[0]
+        out, index_all, frac_all = _encode(positions, table, level_params, num_dense, keep=True)
         ctx.grad_storage = grad_storage
         ctx.need_pos_grad = ctx.needs_input_grad[0]
         if ctx.need_pos_grad:
@@ -314,7 +328,7 @@ class _HashGridFunction(torch.autograd.Function):
             ctx.save_for_backward(index_all, frac_all, level_params, table, inside)
         else:
             ctx.save_for_backward(index_all, frac_all, level_params, table)
-        return torch.view_as_real(out) if rows.complex else out
+        return out
 
     @staticmethod
     @once_differentiable
@@ -380,7 +394,10 @@ def hash_grid_encode(
     """
     batch_shape = positions.shape[:-1]
     flat_pos = positions.reshape(-1, 3).to(table.dtype)
-    out = _HashGridFunction.apply(flat_pos, table, level_params, num_dense, grad_storage)
+    if torch.is_grad_enabled() and (table.requires_grad or flat_pos.requires_grad):
+        out = _HashGridFunction.apply(flat_pos, table, level_params, num_dense, grad_storage)
+    else:  # rendering / queries: nothing is kept for a backward
+        out = _encode(flat_pos, table, level_params, num_dense, keep=False)[0]
     return out.reshape(*batch_shape, level_params.shape[0] * table.shape[1])
 
 

@@ -298,3 +298,14 @@ def test_table_gradient_storage_is_recycled_only_when_free():
     # Without zero_grad the second backward accumulates onto the first, as for any parameter.
     enc(x2).mul(up2).sum().backward()
     torch.testing.assert_close(enc.hash_table.grad, _grad_of(fresh, x1, up1) + _grad_of(fresh, x2, up2))
+
+
+def test_no_grad_forward_equals_the_differentiable_one(monkeypatch):
+    _small_chunks(monkeypatch, 7)
+    enc = HashEncoding(**SMALL)
+    x = torch.rand(30, 3, generator=torch.Generator().manual_seed(8))
+    with_graph = enc(x)
+    with torch.no_grad():
+        without = enc(x)
+    assert with_graph.requires_grad and not without.requires_grad
+    torch.testing.assert_close(without, with_graph.detach(), rtol=0, atol=0)
