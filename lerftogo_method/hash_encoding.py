@@ -126,10 +126,17 @@ def _use_complex(table: Tensor) -> bool:
 
 
 def _cells(
-    p: Float[Tensor, "3 m"], res_f: Float[Tensor, "num_levels 1 1"], level_params: Int[Tensor, "num_levels 6"]
+    p: Float[Tensor, "3 m"],
+    res_f: Float[Tensor, "num_levels 1 1"],
+    level_params: Int[Tensor, "num_levels 6"],
+    frac_out: Optional[Tensor] = None,
 ) -> Tuple[Int[Tensor, "num_levels 3 m"], Float[Tensor, "num_levels 3 m"]]:
-    """Each level's lower cell corner (integer) and the position's fraction inside the cell."""
-    scaled = p[None] * res_f  # [L, 3, m]
+    """Each level's lower cell corner (integer) and the position's fraction inside the cell (written into
+    ``frac_out``, ``L * 3 * m`` elements, when given)."""
+    if frac_out is None:
+        scaled = p[None] * res_f  # [L, 3, m]
+    else:
+        scaled = torch.mul(p[None], res_f, out=frac_out.view(res_f.shape[0], 3, p.shape[1]))
     lower = torch.floor(scaled)
     torch.minimum(lower, res_f - 1.0, out=lower)  # keeps x == 1 inside the last cell (with frac == 1)
     frac = scaled.sub_(lower)
@@ -299,11 +306,10 @@ def _encode(
     step = _chunk_points(n, num_levels, table.device)
     for s in range(0, n, step):
         m = min(step, n - s)
-        lower, frac = _cells(p[:, s : s + m], res_f, level_params)
+        frac_block = None if frac_all is None else frac_all[num_levels * 3 * s : num_levels * 3 * (s + m)]
+        lower, frac = _cells(p[:, s : s + m], res_f, level_params, frac_out=frac_block)
         block = None if index_all is None else index_all[num_levels * 8 * s : num_levels * 8 * (s + m)]
         index = _corner_index(lower, level_params, num_dense, out=block)
-        if frac_all is not None:
-            frac_all[num_levels * 3 * s : num_levels * 3 * (s + m)].view(num_levels, 3, m).copy_(frac)
         out[s : s + m] = _blend(rows.gather(index), rows.weights(frac)).transpose(0, 1)
     return (torch.view_as_real(out) if rows.complex else out), index_all, frac_all
 
