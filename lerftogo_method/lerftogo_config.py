@@ -96,7 +96,6 @@ def lerftogo_cpu_config() -> TrainerConfig:
                 mono_depth=MonoDepthConfig(extractor="oracle-depth"),
                 clip_extractor="oracle-clip",
                 dino_extractor="oracle-dino",
-                language_rays_per_batch=256,
             ),
             model=LerfTogoModelConfig(
                 eval_num_rays_per_chunk=1 << 12,
