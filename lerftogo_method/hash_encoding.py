@@ -126,17 +126,10 @@ def _use_complex(table: Tensor) -> bool:
 
 
 def _cells(
-    p: Float[Tensor, "3 m"],
-    res_f: Float[Tensor, "num_levels 1 1"],
-    level_params: Int[Tensor, "num_levels 6"],
-    frac_out: Optional[Tensor] = None,
+    p: Float[Tensor, "3 m"], res_f: Float[Tensor, "num_levels 1 1"], level_params: Int[Tensor, "num_levels 6"]
 ) -> Tuple[Int[Tensor, "num_levels 3 m"], Float[Tensor, "num_levels 3 m"]]:
-    """Each level's lower cell corner (integer) and the position's fraction inside the cell (written into
-    ``frac_out``, ``L * 3 * m`` elements, when given)."""
-    if frac_out is None:
-        scaled = p[None] * res_f  # [L, 3, m]
-    else:
-        scaled = torch.mul(p[None], res_f, out=frac_out.view(res_f.shape[0], 3, p.shape[1]))
+    """Each level's lower cell corner (integer) and the position's fraction inside the cell."""
+    scaled = p[None] * res_f  # [L, 3, m]
     lower = torch.floor(scaled)
     torch.minimum(lower, res_f - 1.0, out=lower)  # keeps x == 1 inside the last cell (with frac == 1)
     frac = scaled.sub_(lower)
@@ -204,11 +197,14 @@ class _Rows:
         self.values = torch.view_as_complex(table) if self.complex else table  # [rows] or [rows, f]
         self.feat = () if self.complex else (table.shape[1],)
 
-    def weights(self, frac: Float[Tensor, "num_levels 3 m"]) -> Tensor:
-        """Per-axis fractions in the values' dtype and shape: ``[L, 3, m, *1]``."""
-        if self.complex:
-            return torch.complex(frac, torch.zeros_like(frac))
-        return frac[..., None]
+    @property
+    def weight_dtype(self) -> torch.dtype:
+        """Fractions are kept as complex numbers (imaginary part 0) for complex rows."""
+        return self.values.dtype
+
+    def weights(self, frac: Tensor) -> Tensor:
+        """Per-axis fractions ``[L, 3, m]`` (in ``weight_dtype``) shaped to blend values: ``[L, 3, m, *1]``."""
+        return frac if self.complex else frac[..., None]
 
     def gather(self, index: Int[Tensor, "num_levels 8 m"]) -> Tensor:
         """Corner values ``[L, 2, 2, 2, m, *f]`` (axes x, y, z offsets), one gather."""
@@ -302,15 +298,19 @@ def _encode(
     index_all = frac_all = None
     if keep:
         index_all = torch.empty(num_levels * 8 * n, dtype=level_params.dtype, device=table.device)
-        frac_all = torch.empty(num_levels * 3 * n, dtype=p.dtype, device=table.device)
+        frac_all = torch.empty(num_levels * 3 * n, dtype=rows.weight_dtype, device=table.device)
     step = _chunk_points(n, num_levels, table.device)
     for s in range(0, n, step):
         m = min(step, n - s)
-        frac_block = None if frac_all is None else frac_all[num_levels * 3 * s : num_levels * 3 * (s + m)]
-        lower, frac = _cells(p[:, s : s + m], res_f, level_params, frac_out=frac_block)
+        lower, frac = _cells(p[:, s : s + m], res_f, level_params)
+        if frac_all is None:
+            w = frac.to(rows.weight_dtype)
+        else:  # written once, in the dtype the blend and the backward use
+            w = frac_all[num_levels * 3 * s : num_levels * 3 * (s + m)].view(num_levels, 3, m)
+            w.copy_(frac)
         block = None if index_all is None else index_all[num_levels * 8 * s : num_levels * 8 * (s + m)]
         index = _corner_index(lower, level_params, num_dense, out=block)
-        out[s : s + m] = _blend(rows.gather(index), rows.weights(frac)).transpose(0, 1)
+        out[s : s + m] = _blend(rows.gather(index), rows.weights(w)).transpose(0, 1)
     return (torch.view_as_real(out) if rows.complex else out), index_all, frac_all
 
 
@@ -352,7 +352,7 @@ class _HashGridFunction(torch.autograd.Function):
             grad_table = storage.zeros(table.shape[0] if rows.complex else table.numel(), rows.values.dtype, table.device)
         grad_pos = None
         if ctx.need_pos_grad:
-            grad_pos = torch.empty((3, n), dtype=frac_all.dtype, device=table.device)
+            grad_pos = torch.empty((3, n), dtype=table.dtype, device=table.device)
             res_f = level_params[:, _RES].to(grad_pos.dtype)[:, None, None]
         step = _chunk_points(n, num_levels, table.device)
         for s in range(0, n, step):
