@@ -76,16 +76,24 @@ class LanguageField(nn.Module):
         return self.dino_net(features.view(-1, features.shape[-1])).view(*features.shape[:-1], -1)
 
 
-def top_weight_samples(k: int, weights: Float[Tensor, "*rays S 1"], *per_sample: Tensor) -> Tuple[Tensor, ...]:
+def top_weight_samples(k: int, weights: Float[Tensor, "*rays S 1"], *per_sample: Tensor,
+                       keep_total: bool = False) -> Tuple[Tensor, ...]:
     """Each ray's ``k`` highest-weight samples: ``weights`` and every ``[*rays, S, C]`` tensor gathered alike.
 
     The language field only ever renders weighted sums along a ray, and a ray's weight concentrates on a
     few samples near its surface, so the rest contribute little; ``k = 0`` (or ``k >= S``) keeps all.
+    With ``keep_total`` the kept weights are rescaled to the ray's whole weight, so that an unnormalised
+    render (DINO) keeps its magnitude where the weight is spread (thin parts, edges) and the field is not
+    pushed to inflate its features there to make up for the dropped samples.
     """
     if not k or k >= weights.shape[-2]:
         return (weights, *per_sample)
     top = torch.topk(weights[..., 0], k, dim=-1).indices[..., None]  # [*rays, k, 1]
-    return tuple(torch.gather(t, -2, top.expand(*top.shape[:-1], t.shape[-1])) for t in (weights, *per_sample))
+    kept = tuple(torch.gather(t, -2, top.expand(*top.shape[:-1], t.shape[-1])) for t in (weights, *per_sample))
+    if keep_total:
+        total, part = weights.sum(dim=-2, keepdim=True), kept[0].sum(dim=-2, keepdim=True)
+        kept = (kept[0] * (total / part.clamp_min(1e-10)), *kept[1:])
+    return kept
 
 
 def render_clip(weights: Float[Tensor, "*rays S 1"], clip: Float[Tensor, "*rays S D"]) -> Float[Tensor, "*rays D"]:

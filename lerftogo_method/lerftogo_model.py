@@ -198,7 +198,8 @@ class LerfTogoModel(NerfactoModel):
                 rows = meta[LANGUAGE_RAY][..., 0].nonzero()[:, 0]
                 weights, positions, dist = weights[rows], positions[rows], dist[rows]
                 angle = None if angle is None else angle[rows]
-            weights, positions, dist = top_weight_samples(self.config.language_samples_per_ray, weights, positions, dist)
+            weights, positions, dist = top_weight_samples(self.config.language_samples_per_ray, weights, positions, dist,
+                                                          keep_total=True)
             feats = lf.grid_features(positions)
             outputs["dino"] = render_features(weights, lf.dino(feats))
             if angle is not None:

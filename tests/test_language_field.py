@@ -53,3 +53,13 @@ def test_top_weight_samples_keeps_each_rays_heaviest_samples():
     for k in (0, 4, 9):
         kept = top_weight_samples(k, weights, positions)
         assert kept[0] is weights and kept[1] is positions
+
+
+def test_top_weight_samples_can_keep_each_rays_total_weight():
+    weights = torch.tensor([[0.125, 0.5, 0.0, 0.25], [0.0, 0.0, 0.75, 0.0625]])[..., None]
+    values = torch.ones(2, 4, 5)
+    w, v = top_weight_samples(2, weights, values, keep_total=True)
+    torch.testing.assert_close(w.sum(dim=(-2, -1)), weights.sum(dim=(-2, -1)))
+    # A constant feature renders as the whole weight times that feature, as with every sample.
+    torch.testing.assert_close(render_features(w, v), render_features(weights, values))
+    torch.testing.assert_close(w[0, :, 0] / w[0, :, 0].sum(), torch.tensor([0.5, 0.25]) / 0.75)
