@@ -21,7 +21,7 @@ from torch import Tensor
 
 from lerftogo_method.dataparser import LerfTogoDataParserConfig
 from lerftogo_method.depth_ranking import DepthRankingPixelSamplerConfig
-from lerftogo_method.lerftogo_model import CLIP_EMBED_DIM, CLIP_TEXT_ENCODER
+from lerftogo_method.lerftogo_model import CLIP_EMBED_DIM, CLIP_TEXT_ENCODER, LANGUAGE_RAY
 from lerftogo_method.features import (DatasetFeatures, FeatureExtractionOptions, extract_dataset_features, make_clip_extractor,
                                       pixel_centers, sample_patch_grid)
 from lerftogo_method.mono_depth import MonoDepthConfig, compute_mono_depths
@@ -60,8 +60,10 @@ class LerfTogoDataManagerConfig(VanillaDataManagerConfig):
     """DINO extractor (``dino``, ``oracle-dino``); used only with a CLIP extractor."""
     feature_options: FeatureExtractionOptions = field(default_factory=lambda: FeatureExtractionOptions(progress=False))
     """Options of both extractors and of the DINO PCA."""
-
-
+    language_rays_per_batch: Optional[int] = None
+    """Rays of each training batch that get CLIP/DINO targets (the batch's last ones, uniformly drawn pixels
+    after the depth-ranking patches); None = every ray. Language never moves geometry, so this only trades
+    language supervision per step for speed."""
 
 
 class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
@@ -70,6 +72,9 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
     def __init__(self, config: LerfTogoDataManagerConfig, device: Union[torch.device, str] = "cpu",
                  test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0, **kwargs) -> None:
         self.features: Optional[DatasetFeatures] = None
+        self._crop_generator: Optional[torch.Generator] = None
+        if config.language_rays_per_batch is not None and config.language_rays_per_batch < 1:
+            raise ValueError(f"language_rays_per_batch must be at least 1 (or None for every ray), not {config.language_rays_per_batch}")
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank, **kwargs)
         if self.language_enabled:
             meta = self.train_dataset.metadata
@@ -129,6 +134,10 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
         self.dino_maps = self.features.dino_stack(self.device) if self.features.dino else None
         sizes = self.clip_geometry.crop_sizes
         self.crop_range_px = (float(sizes.min()), float(sizes.max()))
+        # Crop sizes come from their own generator (seeded from the global one), so how many rays get language
+        # targets never changes the random stream that draws the geometry's ray batches.
+        self._crop_generator = torch.Generator(device=self.clip_packed.table.device)
+        self._crop_generator.manual_seed(int(torch.randint(0, 2**62, (1,))))
         self.train_dataset.metadata[CLIP_EMBED_DIM] = int(self.features.embed_dim)
 
     def language_targets(self, indices: Tensor) -> Dict[str, Tensor]:
@@ -138,7 +147,7 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
         cams, ys, xs = indices[:, 0].long(), indices[:, 1], indices[:, 2]
         n = indices.shape[0]
         lo, hi = self.crop_range_px
-        crop_px = lo + (hi - lo) * torch.rand(n, device=self.clip_packed.table.device)
+        crop_px = lo + (hi - lo) * torch.rand(n, device=self.clip_packed.table.device, generator=self._crop_generator)
         pixels = pixel_centers(ys.to(crop_px.device), xs.to(crop_px.device))
         out = {"clip": self.clip_geometry.interpolate(self.clip_packed, pixels, crop_px, image_indices=cams)}
         if self.dino_maps is not None:
@@ -150,10 +159,20 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
     def next_train(self, step: int):
         ray_bundle, batch = super().next_train(step)
         if self.features is not None:
-            targets = self.language_targets(batch["indices"])
-            angle = targets.pop("clip_crop_angle").to(ray_bundle.origins.device)
+            n = batch["indices"].shape[0]
+            k = self.config.language_rays_per_batch
+            subset = k is not None and k < n
+            first = n - k if subset else 0
+            targets = self.language_targets(batch["indices"][first:])
+            device = ray_bundle.origins.device
+            angle = torch.zeros((n, 1), device=device)
+            angle[first:] = targets.pop("clip_crop_angle").to(device)
             if ray_bundle.metadata is None:
                 ray_bundle.metadata = {}
             ray_bundle.metadata["clip_crop_angle"] = angle
+            if subset:
+                chosen = torch.zeros((n, 1), dtype=torch.bool, device=device)
+                chosen[first:] = True
+                ray_bundle.metadata[LANGUAGE_RAY] = chosen
             batch.update(targets)
         return ray_bundle, batch
