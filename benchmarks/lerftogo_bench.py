@@ -413,34 +413,19 @@ class SceneRunner:
         self.llm_failed: Optional[str] = None
 
     def _scene_cloud(self, model_config: Optional[Path], cache: Optional[Path]):
-        """The scene cloud, loaded from ``cache`` when it was rendered from the same model with the same settings
-        (a NeRF's takes minutes on a CPU; a re-query of a trained scene should not pay for it again)."""
-        from grasping.scene_cloud import SceneCloud, SceneCloudConfig, scene_point_cloud
+        """The scene cloud: a trained model's is the one cached beside its checkpoint (shared with lerftogo-grasp
+        and the grasp viewer); the ground truth's is cached at ``cache`` (a re-run should not pay for it again)."""
+        from grasping.scene_cloud import SceneCloudConfig, cached_scene_cloud
 
         c = self.plan.config
-        if model_config is None:
-            made_from = self.gt.capture_dir / "transforms.json"
-        else:
-            from lerftogo_method.training import find_checkpoint
-
-            made_from = find_checkpoint(model_config)
-        stamp = json.dumps(_jsonable({"source": made_from, "made": made_from.stat().st_mtime_ns, "field": c.field,
-                                      "cloud": [c.cloud_resolution_scale, c.cloud_max_views]}), sort_keys=True)
-        if cache is not None and cache.is_file():
-            with np.load(cache, allow_pickle=False) as z:
-                if str(z["stamp"]) == stamp:
-                    return SceneCloud(z["points"], z["colors"], z["normals"]), True
         cloud_config = SceneCloudConfig()
         if c.cloud_max_views is not None:
             cloud_config.max_views = c.cloud_max_views
         if c.cloud_resolution_scale is not None:
             cloud_config.resolution_scale = c.cloud_resolution_scale
-        cloud = scene_point_cloud(self.field_scene, cloud_config)
-        if cache is not None:
-            buf = io.BytesIO()
-            np.savez(buf, points=cloud.points, colors=cloud.colors, normals=cloud.normals, stamp=np.array(stamp))
-            write_atomic(cache, buf.getvalue())
-        return cloud, False
+        if model_config is None:
+            return cached_scene_cloud(self.field_scene, cloud_config, cache=cache, source=self.gt.capture_dir / "transforms.json")
+        return cached_scene_cloud(self.field_scene, cloud_config)
 
     def _panel_without_grasps(self, rec: Dict[str, Any], grasp_config: Any) -> None:
         """A figure panel for a query whose object was found but had no grasp: the extraction is run again

@@ -31,7 +31,7 @@ from grasping.planner import make_planner, plan_from_hemisphere
 from grasping.nms import NMSConfig
 from grasping.ranking import RankedGrasps, RankingConfig, rank_grasps
 from grasping.scene import GraspScene
-from grasping.scene_cloud import SceneCloud, SceneCloudConfig, scene_point_cloud
+from grasping.scene_cloud import SceneCloud, SceneCloudConfig, cached_scene_cloud
 
 __all__ = ["GraspQueryConfig", "GraspQueryResult", "NoGraspError", "run_grasp_query"]
 
@@ -93,7 +93,8 @@ def run_grasp_query(
     cloud: Optional[SceneCloud] = None,
     progress: Optional[Callable[[str], None]] = None,
 ) -> GraspQueryResult:
-    """Ranked grasps (best first) for the part of the object. ``cloud`` reuses a scene cloud across queries;
+    """Ranked grasps (best first) for the part of the object. ``cloud`` reuses a scene cloud across queries
+    (without it, the scene's cached cloud is loaded or built: :func:`grasping.scene_cloud.cached_scene_cloud`);
     ``progress(stage)`` is called as each stage starts."""
     cfg = config or GraspQueryConfig()
     say = progress or (lambda stage: None)
@@ -108,7 +109,7 @@ def run_grasp_query(
         return out
 
     if cloud is None:
-        cloud = timed("scene_cloud", lambda: scene_point_cloud(scene, cfg.cloud))
+        cloud = timed("scene_cloud", lambda: cached_scene_cloud(scene, cfg.cloud)[0])
     planner = make_planner(cfg.planner, **cfg.planner_options)
     lo, hi = scene.workspace()
     centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, max(lo[2], 0.0)])

@@ -35,7 +35,7 @@ from grasping.grasp_query import GraspQueryConfig, GraspQueryResult, NoGraspErro
 from grasping.object_extraction import ObjectNotFoundError
 from grasping.ranking import RankedGrasps, RankingConfig
 from grasping.scene import GraspScene, parse_query
-from grasping.scene_cloud import SceneCloud, scene_point_cloud
+from grasping.scene_cloud import SceneCloud, cached_scene_cloud
 
 __all__ = [
     "CLOUD_NODE",
@@ -201,7 +201,7 @@ class GraspViewer:
             raise ValueError(f"top_k must lie in [1, max_top_k={config.max_top_k}], got {config.top_k}")
         self.config = config
         self.scene = scene
-        self.cloud = cloud if cloud is not None else scene_point_cloud(scene, config.grasp.cloud)
+        self.cloud = cloud if cloud is not None else cached_scene_cloud(scene, config.grasp.cloud)[0]
         self.result: Optional[GraspQueryResult] = None
         self.last_summary: Optional[QuerySummary] = None
         self.semantic_weight = float(config.semantic_weight)
@@ -470,7 +470,7 @@ def main(args: GraspViewerCliArgs, console: Optional[Console] = None, serve_fore
         with console.status("loading the scene"):
             scene = load_scene(args.load_config, args.scene_gt)
         with console.status("building the scene point cloud"):
-            cloud = scene_point_cloud(scene, args.viewer.grasp.cloud)
+            cloud, _ = cached_scene_cloud(scene, args.viewer.grasp.cloud, console=console)
         viewer = args.viewer.setup(scene, cloud)
     except (ValueError, FileNotFoundError) as err:
         console.print(f"[bold red]error:[/bold red] {escape(str(err))}", highlight=False, soft_wrap=True)

@@ -5,6 +5,11 @@ the world <-> nerfstudio transform is the dataparser's (``p_ns = scale * (R p + 
 grasping stage sees stays in world metres. Depth comes from the rendered median depth along each ray,
 turned into world points with the camera's own ray origins and directions, so any camera model the
 dataparser produced works.
+
+Renders ask the model for exactly what the caller needs (:class:`lerftogo_method.lerftogo_model.RenderRequest`):
+geometry only for the scene cloud, DINO only on the pixels that hit something (``accumulation_threshold``)
+for the top-down and orbit views; relevancy at 3D points searches every scale on a subsample of the
+considered points and evaluates the chosen one on all (:meth:`LerfTogoModel.point_relevancy`).
 """
 
 from __future__ import annotations
@@ -18,7 +23,8 @@ import numpy as np
 import torch
 from jaxtyping import Bool, Float
 
-from grasping.scene import PointRelevancy, SceneView, VirtualCamera, relevancy_scale_search
+from grasping.scene import PointRelevancy, SceneView, VirtualCamera
+from grasping.scene_cloud import CACHE_FILE as CLOUD_CACHE_FILE
 
 __all__ = ["NerfScene", "NerfSceneConfig"]
 
@@ -73,6 +79,9 @@ class NerfScene:
         self.query_scales = tuple(config.query_scales or self.model.config.query_scales_m)
         oracle = str(getattr(dm, "clip_extractor", "")).startswith("oracle")
         self.relevancy_floor = config.relevancy_floor if config.relevancy_floor is not None else (0.8 if oracle else 0.5)
+        self.cloud_source_path: Optional[Path] = Path(self.checkpoint) if self.checkpoint else None
+        """The checkpoint: the scene cloud cached beside it is rebuilt when it changes."""
+        self.cloud_cache_path: Path = self.config_path.parent / CLOUD_CACHE_FILE
 
     # -- frames -------------------------------------------------------------------------------
     def world_to_nerf(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, "N 3"]:
@@ -126,13 +135,13 @@ class NerfScene:
     # -- rendering ----------------------------------------------------------------------------
     @torch.no_grad()
     def render(self, camera: VirtualCamera, phrases: Sequence[str] = (), with_dino: bool = True) -> SceneView:
+        from lerftogo_method.lerftogo_model import RenderRequest
+
         cams = self._nerf_camera(camera)
         bundle = cams.generate_rays(camera_indices=0, keep_shape=True)
-        self.model.set_positives(list(phrases))
-        try:
-            out = self.model.get_outputs_for_camera_ray_bundle(bundle)
-        finally:
-            self.model.set_positives([])
+        request = RenderRequest(depth_spread=True, dino=with_dino, phrases=tuple(phrases), per_scale=bool(phrases),
+                                  min_accumulation=self.config.accumulation_threshold)
+        out = self.model.render_camera(bundle, request)
         h, w = camera.height, camera.width
         depth_ns = out["depth"].reshape(h, w).detach().cpu().numpy().astype(np.float64)
         origins = bundle.origins.reshape(h, w, 3).detach().cpu().numpy().astype(np.float64)
@@ -146,8 +155,9 @@ class NerfScene:
         rel: Dict[str, np.ndarray] = {}
         for i, phrase in enumerate(phrases):
             rel[phrase] = out[f"relevancy_scales_{i}"].reshape(h, w, -1).detach().cpu().numpy().astype(np.float32)
+        spread = out["depth_spread"].reshape(h, w).detach().cpu().numpy().astype(np.float64) / self._s
         return SceneView(camera=camera, rgb=rgb, depth=depth, points=points, valid=valid, dino=dino, relevancy=rel,
-                         scales=tuple(self.model.config.query_scales_m))
+                         scales=tuple(self.model.config.query_scales_m), depth_spread=spread)
 
     # -- features at points -------------------------------------------------------------------
     def _points_tensor(self, points: np.ndarray) -> torch.Tensor:
@@ -155,18 +165,19 @@ class NerfScene:
 
     @torch.no_grad()
     def dino_at(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, "N C"]:
-        out = []
-        for chunk in np.array_split(np.asarray(points).reshape(-1, 3), max(1, len(points) // 65536 + 1)):
-            out.append(self.model.language_at_points(self._points_tensor(chunk), self.query_scales[0])[1].cpu().numpy())
-        return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 128), np.float32)
+        pts = np.asarray(points).reshape(-1, 3)
+        return self.model.dino_at_points(self._points_tensor(pts)).cpu().numpy().astype(np.float32)
 
     @torch.no_grad()
     def relevancy_at(self, points: Float[np.ndarray, "N 3"], phrase: str, mask: Optional[Bool[np.ndarray, "N"]] = None,
                      scales: Optional[Sequence[float]] = None) -> PointRelevancy:
+        """Every scale on an even subsample of the considered points (the model's ``scale_search_rays``),
+        then the chosen scale on all points."""
         scales = tuple(scales or self.query_scales)
         pts = self._points_tensor(np.asarray(points).reshape(-1, 3))
-        per_scale = []
-        for s in scales:
-            res = self.model.point_relevancy(pts, phrase, scales=[s])
-            per_scale.append(res.relevancy.detach().cpu().numpy())
-        return relevancy_scale_search(np.stack(per_scale, axis=1), scales, mask)
+        if len(pts) == 0:
+            raise ValueError("no points to query")
+        m = None if mask is None else torch.from_numpy(np.asarray(mask, dtype=bool).reshape(-1)).to(self.device)
+        res = self.model.point_relevancy(pts, phrase, mask=m, scales=scales)
+        return PointRelevancy(relevancy=res.relevancy.detach().cpu().numpy().astype(np.float64), scale=res.scale,
+                              activation=res.activation, per_scale_activation=res.per_scale_activation.numpy())

@@ -72,6 +72,8 @@ class SceneView:
     relevancy: Dict[str, Float[np.ndarray, "H W S"]] = field(default_factory=dict)
     """Per phrase: relevancy at each scale of ``scales`` (the caller runs the scale search, with a mask)."""
     scales: Tuple[float, ...] = ()
+    depth_spread: Optional[Float[np.ndarray, "H W"]] = None
+    """Metres between the 25 % and 75 % quantiles of each ray's weight along it (a NeRF's; None: exact depth)."""
 
 
 @dataclass

@@ -1,23 +1,66 @@
-"""The scene point cloud for grasp planning: depth deprojected from the training views.
+"""The scene point cloud for grasp planning: depth deprojected from the training views, cleaned, cached.
 
 As ``ns-export pointcloud`` does for a NeRF, but through the :class:`~grasping.scene.GraspScene`
-interface (so the ground-truth scene gives the same kind of cloud): render a subset of the training
-cameras, keep pixels that hit geometry, and clean the union (workspace crop in metres, outlier
-rejection, voxel grid, normals oriented towards the view each point came from).
+interface (so the ground-truth scene gives the same kind of cloud): render the training cameras
+(geometry only), keep the pixels whose depth can be trusted, and clean the union.
+
+Which pixels are trusted, in order (each a generic rule, no scene-specific value):
+
+1. **hit something** (the scene's ``valid``: for a NeRF, accumulated opacity > 0.5) with a **single
+   depth**: the ray's weight is concentrated (the 25-75 % quantiles of its weight distribution within
+   ``max_depth_spread``; the depth itself is the median of that distribution). A ray passing through a
+   faint floater before the surface spreads its weight and has no single depth.
+2. **not grazing**: the normal from the depth image's gradients (see below) makes less than
+   ``max_view_angle_deg`` with the view ray. Pixels across a depth discontinuity (silhouettes: the
+   "flying pixels" between an object and what lies behind it) have such a normal, as have surfaces seen
+   edge-on, whose depth is the least accurate.
+3. **multi-view consistency**: projected into every other view that sees that spot, a point must lie on
+   that view's own depth (within ``consistency_tolerance``) in at least ``min_confirming_views`` of them,
+   and in no fewer views than those that see *through* it (their surface lies beyond the point, so the
+   point is empty space for them).
+
+then the grasping stage's clean-up (:class:`~grasping.point_cloud.PointCloudConfig`: workspace crop in
+metres, statistical and radius outliers, voxel grid).
+
+Each point's **normal** comes from the rendered depth of the view it was seen in: the cross product of
+the depth image's horizontal and vertical gradients (central differences of the deprojected points),
+oriented towards that view's camera, then averaged per voxel. A depth image is a surface
+parametrisation, so its gradients give the tangent plane without the neighbour search that mixes the
+two sides of a thin part (a handle, a blade) or a floater into a PCA normal.
+
+**Caching**: the cloud is a product of the trained model. :func:`cached_scene_cloud` writes it beside
+the checkpoint (``<run>/scene_cloud.npz``) the first time a query, the grasp viewer or the benchmark
+needs it, and every later one loads it (a NeRF's takes minutes on a CPU); the file is keyed by the
+checkpoint (path, size, modification time) and these settings, and rebuilt when either changes. It is
+built on first use by the grasping stage rather than at the end of ``ns-train`` because it is defined
+in the grasping stage's terms (world metres, the workspace box, the clean-up the planner expects) and
+the ground-truth scene builds it the same way; ``lerftogo_method`` imports nothing of ``grasping``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import io
+import json
+import os
+import tempfile
 from dataclasses import dataclass, field, replace
-from typing import Optional
+from pathlib import Path
+from typing import Callable, List, Optional, Tuple
 
 import numpy as np
-from jaxtyping import Float
+from jaxtyping import Bool, Float
+from rich.console import Console
 
-from grasping.point_cloud import PointCloudConfig, clean_point_cloud
-from grasping.scene import GraspScene
+from grasping.point_cloud import PointCloudConfig, crop_box, radius_outlier_removal, statistical_outlier_removal, voxel_downsample
+from grasping.scene import GraspScene, SceneView, VirtualCamera
 
-__all__ = ["SceneCloud", "SceneCloudConfig", "scene_point_cloud"]
+__all__ = ["SceneCloud", "SceneCloudConfig", "cached_scene_cloud", "cloud_from_views", "consistent_points",
+           "depth_normals", "render_cloud_views", "scene_point_cloud"]
+
+CACHE_FILE = "scene_cloud.npz"
+CACHE_FORMAT = 2
+"""Bumped when the cloud's construction changes, so older caches are rebuilt."""
 
 
 @dataclass
@@ -33,6 +76,15 @@ class SceneCloudConfig:
     total_pixels: int = 1_000_000
     """...and to at most this many pixels over all views together (rays are what a NeRF render costs: about
     8 minutes for 1M rays of the 600-step CPU model on 2 cores; lower ``max_views`` on a CPU)."""
+    max_depth_spread: float = 0.01
+    """Metres: a ray whose 25-75 % weight quantiles lie farther apart has no single depth (NeRF scenes)."""
+    max_view_angle_deg: float = 80.0
+    """Pixels whose depth-gradient normal is farther than this from facing the camera are dropped."""
+    consistency_tolerance: float = 0.01
+    """Metres: a point confirms (or is seen through by) another view when it lies within this of (or this
+    far in front of) that view's depth."""
+    min_confirming_views: int = 1
+    """Other views that must confirm a point (0 turns the multi-view check off)."""
     cleanup: PointCloudConfig = field(default_factory=PointCloudConfig)
     use_scene_workspace: bool = True
     """Crop to the scene's own workspace box (the table and what stands on it) instead of ``cleanup``'s."""
@@ -43,36 +95,231 @@ class SceneCloud:
     points: Float[np.ndarray, "N 3"]
     colors: Float[np.ndarray, "N 3"]
     normals: Float[np.ndarray, "N 3"]
+    """Unit normals from the depth of the view each point came from, facing that view."""
 
     def __len__(self) -> int:
         return len(self.points)
 
 
-def scene_point_cloud(scene: GraspScene, config: Optional[SceneCloudConfig] = None, progress=None) -> SceneCloud:
-    """World-frame cloud of the scene with colours and normals. ``progress(i, n)`` is called per view."""
+# -- per view --------------------------------------------------------------------------------------
+def depth_normals(view: SceneView) -> Tuple[Float[np.ndarray, "H W 3"], Bool[np.ndarray, "H W"]]:
+    """Normals from the gradients of a view's deprojected depth, facing its camera, and where they exist.
+
+    Central differences where both neighbours are valid, one-sided at a valid/invalid border; pixels with
+    no valid neighbour along an axis get no normal.
+    """
+    p, ok = view.points.astype(np.float64), view.valid
+
+    def gradient(axis: int) -> Tuple[np.ndarray, np.ndarray]:
+        fwd = np.zeros_like(p)
+        bwd = np.zeros_like(p)
+        has_fwd = np.zeros(ok.shape, bool)
+        has_bwd = np.zeros(ok.shape, bool)
+        sl = [slice(None)] * 2
+        lo, hi = list(sl), list(sl)
+        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+        lo, hi = tuple(lo), tuple(hi)
+        fwd[lo] = p[hi] - p[lo]
+        has_fwd[lo] = ok[hi] & ok[lo]
+        bwd[hi] = p[hi] - p[lo]
+        has_bwd[hi] = ok[hi] & ok[lo]
+        both = has_fwd & has_bwd
+        g = np.where(both[..., None], 0.5 * (fwd + bwd), np.where(has_fwd[..., None], fwd, bwd))
+        return g, has_fwd | has_bwd
+
+    du, ok_u = gradient(1)
+    dv, ok_v = gradient(0)
+    n = np.cross(du, dv)
+    norm = np.linalg.norm(n, axis=-1)
+    has = ok & ok_u & ok_v & (norm > 1e-12)
+    n = n / np.maximum(norm, 1e-12)[..., None]
+    to_camera = view.camera.position - p
+    flip = np.einsum("hwc,hwc->hw", n, to_camera) < 0
+    n[flip] *= -1
+    return n, has
+
+
+def _view_angle_ok(view: SceneView, normals: np.ndarray, has: np.ndarray, max_angle_deg: float) -> np.ndarray:
+    to_camera = view.camera.position - view.points
+    dist = np.maximum(np.linalg.norm(to_camera, axis=-1), 1e-12)
+    cos = np.einsum("hwc,hwc->hw", normals, to_camera) / dist
+    return has & (cos >= np.cos(np.radians(max_angle_deg)))
+
+
+# -- across views ----------------------------------------------------------------------------------
+def _project(points: np.ndarray, cam: VirtualCamera) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v) pixel indices and camera z of world points in ``cam`` (OpenCV)."""
+    r, t = cam.c2w[:3, :3], cam.c2w[:3, 3]
+    pc = (points - t) @ r  # world -> camera: R^T (p - t)
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.floor(cam.fx * pc[:, 0] / z + cam.cx).astype(np.int64, copy=False)
+        v = np.floor(cam.fy * pc[:, 1] / z + cam.cy).astype(np.int64, copy=False)
+    return u, v, z
+
+
+def consistent_points(points: Float[np.ndarray, "N 3"], source_view: np.ndarray, views: List[SceneView],
+                      tolerance: float, min_confirming: int) -> Bool[np.ndarray, "N"]:
+    """Keep mask: each point (seen in ``views[source_view[i]]``) lies on the depth of at least
+    ``min_confirming`` other views that see its spot, and of no fewer than the views that see past it."""
+    n = len(points)
+    confirm = np.zeros(n, np.int32)
+    contradict = np.zeros(n, np.int32)
+    for j, view in enumerate(views):
+        cam = view.camera
+        u, v, z = _project(points, cam)
+        inside = (z > 1e-6) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height) & (source_view != j)
+        idx = np.flatnonzero(inside)
+        if len(idx) == 0:
+            continue
+        d = view.depth[v[idx], u[idx]]
+        seen = view.valid[v[idx], u[idx]] & (d > 0)
+        idx, d = idx[seen], d[seen]
+        gap = z[idx] - d  # > 0: behind the view's surface (occluded from it, no evidence)
+        confirm[idx[np.abs(gap) <= tolerance]] += 1
+        contradict[idx[gap < -tolerance]] += 1
+    return (confirm >= min_confirming) & (confirm >= contradict)
+
+
+# -- the cloud -------------------------------------------------------------------------------------
+def render_cloud_views(scene: GraspScene, config: Optional[SceneCloudConfig] = None, progress=None) -> List[SceneView]:
+    """The views a cloud is made from (geometry only): the training cameras, sized by ``config``."""
     cfg = config or SceneCloudConfig()
     cams = scene.training_cameras()
     if not cams:
         raise ValueError(f"scene {scene.name!r} has no training cameras to build a point cloud from")
     if cfg.max_views and len(cams) > cfg.max_views:
         cams = [cams[i] for i in np.linspace(0, len(cams) - 1, cfg.max_views).round().astype(int)]
-    pts, cols, views = [], [], []
+    views = []
     for i, cam in enumerate(cams):
         budget = min(cfg.pixels_per_view, cfg.total_pixels / len(cams))
         factor = cfg.resolution_scale if cfg.resolution_scale is not None else min(1.0, (budget / (cam.width * cam.height)) ** 0.5)
-        view = scene.render(cam.scaled(factor), with_dino=False)
-        m = view.valid
-        pts.append(view.points[m])
-        cols.append(view.rgb[m])
-        views.append(np.broadcast_to(cam.position, (int(m.sum()), 3)))
+        views.append(scene.render(cam.scaled(factor), with_dino=False))
         if progress is not None:
             progress(i + 1, len(cams))
-    points, colors, viewpoints = np.concatenate(pts), np.concatenate(cols), np.concatenate(views)
+    return views
+
+
+def scene_point_cloud(scene: GraspScene, config: Optional[SceneCloudConfig] = None, progress=None) -> SceneCloud:
+    """World-frame cloud of the scene with colours and depth normals. ``progress(i, n)`` is called per view."""
+    cfg = config or SceneCloudConfig()
+    return cloud_from_views(scene, render_cloud_views(scene, cfg, progress), cfg)
+
+
+def cloud_from_views(scene: GraspScene, views: List[SceneView], config: Optional[SceneCloudConfig] = None) -> SceneCloud:
+    """The cleaned cloud of rendered ``views`` (the module docstring's rules, in order)."""
+    cfg = config or SceneCloudConfig()
+    trusted: List[np.ndarray] = []
+    normals: List[np.ndarray] = []
+    for view in views:
+        nrm, has = depth_normals(view)
+        ok = _view_angle_ok(view, nrm, has, cfg.max_view_angle_deg)
+        spread = getattr(view, "depth_spread", None)
+        if spread is not None:
+            ok &= spread <= cfg.max_depth_spread
+        trusted.append(ok)
+        normals.append(nrm)
+        # a view's depth is only evidence where it is trusted: the consistency check reads ``valid``
+    checked = [dataclasses.replace(v, valid=m) for v, m in zip(views, trusted)]
+    pts = np.concatenate([v.points[m] for v, m in zip(views, trusted)])
+    cols = np.concatenate([v.rgb[m] for v, m in zip(views, trusted)])
+    nrms = np.concatenate([n[m] for n, m in zip(normals, trusted)])
+    source = np.concatenate([np.full(int(m.sum()), i) for i, m in enumerate(trusted)])
+    if cfg.min_confirming_views > 0 and len(views) > 1:
+        keep = consistent_points(pts, source, checked, cfg.consistency_tolerance, cfg.min_confirming_views)
+        pts, cols, nrms = pts[keep], cols[keep], nrms[keep]
     cleanup = cfg.cleanup
     if cfg.use_scene_workspace:
         lo, hi = scene.workspace()
         cleanup = replace(cleanup, workspace_lower=tuple(map(float, lo)), workspace_upper=tuple(map(float, hi)))
-    p, c, n = clean_point_cloud(points, colors, cleanup, viewpoints=viewpoints)
+    p, c, n = _clean(pts, cols, nrms, cleanup)
     if len(p) == 0:
         raise ValueError(f"scene {scene.name!r}: no points inside the workspace box {cleanup.workspace_lower}..{cleanup.workspace_upper}")
-    return SceneCloud(p, np.zeros_like(p) if c is None else c, n)
+    return SceneCloud(p, c.astype(np.float32), n)
+
+
+def _clean(points: np.ndarray, colors: np.ndarray, normals: np.ndarray, cfg: PointCloudConfig):
+    """:class:`PointCloudConfig`'s crop, outlier filters and voxel grid, carrying the given normals."""
+    keep = crop_box(points, cfg.workspace_lower, cfg.workspace_upper)
+    p, c, n = points[keep], colors[keep], normals[keep]
+    for mask_fn in (
+        (lambda q: statistical_outlier_removal(q, cfg.sor_k, cfg.sor_std_ratio)) if cfg.sor_k > 0 else None,
+        (lambda q: radius_outlier_removal(q, cfg.radius, cfg.radius_min_neighbors)) if cfg.radius_min_neighbors > 0 else None,
+    ):
+        if mask_fn is not None and len(p):
+            m = mask_fn(p)
+            p, c, n = p[m], c[m], n[m]
+    if cfg.voxel_size > 0 and len(p):
+        p, c, n = voxel_downsample(p, cfg.voxel_size, c, n)
+    return p, c, n
+
+
+# -- cache -----------------------------------------------------------------------------------------
+def _jsonable(obj):
+    if dataclasses.is_dataclass(obj):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(obj).items()}
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def cloud_stamp(source: Path, config: SceneCloudConfig) -> str:
+    """What a cached cloud was made from: the source file's identity and the settings."""
+    st = Path(source).stat()
+    return json.dumps({"format": CACHE_FORMAT, "source": str(Path(source).resolve()), "size": st.st_size,
+                       "mtime_ns": st.st_mtime_ns, "config": _jsonable(config)}, sort_keys=True)
+
+
+def _read(cache: Path, stamp: str) -> Optional[SceneCloud]:
+    try:
+        with np.load(cache, allow_pickle=False) as z:
+            if str(z["stamp"]) != stamp:
+                return None
+            return SceneCloud(z["points"], z["colors"], z["normals"])
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _write(cache: Path, cloud: SceneCloud, stamp: str) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, points=cloud.points, colors=cloud.colors, normals=cloud.normals, stamp=np.array(stamp))
+    fd, tmp = tempfile.mkstemp(prefix=f".{cache.name}.", dir=cache.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.getvalue())
+        os.replace(tmp, cache)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def cached_scene_cloud(scene: GraspScene, config: Optional[SceneCloudConfig] = None, cache: Optional[Path] = None,
+                       source: Optional[Path] = None, progress: Optional[Callable[[int, int], None]] = None,
+                       console: Optional[Console] = None) -> Tuple[SceneCloud, bool]:
+    """The scene cloud and whether it was loaded: read from ``cache`` when it was built from ``source`` (its
+    path, size and time) with the same settings, else built and written there (atomically).
+
+    ``cache``/``source`` default to the scene's own (``scene.cloud_cache_path`` / ``scene.cloud_source_path``:
+    a trained model's run folder and checkpoint); a scene without them is built every time. An unwritable
+    cache folder only costs the rebuild next time (a warning on ``console``).
+    """
+    cfg = config or SceneCloudConfig()
+    cache = cache if cache is not None else getattr(scene, "cloud_cache_path", None)
+    source = source if source is not None else getattr(scene, "cloud_source_path", None)
+    stamp = cloud_stamp(source, cfg) if cache is not None and source is not None and Path(source).exists() else None
+    if stamp is not None and Path(cache).is_file():
+        cloud = _read(Path(cache), stamp)
+        if cloud is not None:
+            return cloud, True
+    cloud = scene_point_cloud(scene, cfg, progress=progress)
+    if stamp is not None:
+        try:
+            _write(Path(cache), cloud, stamp)
+        except OSError as err:
+            if console is not None:
+                console.print(f"[yellow]scene cloud not cached ({err}); it is rebuilt next time[/yellow]")
+    return cloud, False

@@ -13,10 +13,19 @@ What differs from Nerfacto, and why:
 * LPIPS is never downloaded (:mod:`lerftogo_method.lazy_lpips`);
 * with a language field, a viewer query box (``object; part``) and a stable ``dino_pca`` colour output
   (:mod:`lerftogo_method.viewer_query`).
+
+Inference renders geometry first and language only where asked (:class:`RenderRequest`): ``forward``
+in eval mode (``ns-export``) and a camera render without a request give rgb, depth and accumulation
+only; a request adds DINO and/or relevancy for the rays that hit something (or a given mask), from each
+ray's ``query_samples_per_ray`` heaviest samples, with the scale search on a ray subsample
+(:func:`lerftogo_method.relevancy.subsampled_scale_search`).
 """
 
 from __future__ import annotations
 
+import threading
+import time
+from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Literal, Optional, Sequence, Tuple, Type
 
@@ -26,23 +35,77 @@ from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttrib
 from nerfstudio.field_components.encodings import HashEncoding as NerfstudioHashEncoding
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
+from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
 from lerftogo_method.dataparser import SCENE_UNITS_PER_METRE
 from lerftogo_method.depth_ranking import depth_ranking_loss
 from lerftogo_method.language_field import LanguageField, LanguageFieldConfig, render_clip, render_features
-from lerftogo_method.relevancy import CANONICAL_NEGATIVES, ScaleSearchResult, relevancy, scale_search
+from lerftogo_method.relevancy import (CANONICAL_NEGATIVES, DEFAULT_MAX_SEARCH_POINTS, ScaleSearchResult, relevancy,
+                                       subsampled_scale_search)
 from lerftogo_method.gradient_scaling import scale_gradients_by_distance
 from lerftogo_method.hash_encoding import HashEncoding
 from lerftogo_method.lazy_lpips import lpips_without_download
 from lerftogo_method.schedule import StagedScheduleConfig
-from lerftogo_method.viewer_query import StableDinoPca, ViewerQuery
+from lerftogo_method.viewer_query import StableDinoPca, ViewerQuery, object_region_in_view
 
 LARGE_HEAD_WIDTH = 128
 CLIP_EMBED_DIM = "clip_embed_dim"  # metadata keys written by LerfTogoDataManager
 CLIP_TEXT_ENCODER = "clip_text_encoder"
 DEFAULT_QUERY_SCALES_M: Tuple[float, ...] = tuple(round(0.01 + i * 0.01, 3) for i in range(30))
 """LERF-style scale search grid: 1 cm to 30 cm."""
+_SAMPLE_POSITIONS = "_language_sample_positions"  # geometry-pass outputs the language pass reads (never returned)
+_SAMPLE_WEIGHTS = "_language_sample_weights"
+
+
+@dataclass(frozen=True)
+class RenderRequest:
+    """What a camera render computes beyond rgb / depth / accumulation (the default: nothing)."""
+
+    depth_spread: bool = False
+    """``depth_spread``: the distance between the 25 % and 75 % quantiles of the ray's weight distribution
+    (scene units); a ray whose weight is spread over a floater and a surface has no single depth."""
+
+    dino: bool = False
+    """``dino``: the rendered 128-d DINO feature per pixel."""
+    dino_pca: bool = False
+    """``dino_pca``: DINO as RGB through the model's stable PCA (:class:`~lerftogo_method.viewer_query.StableDinoPca`)."""
+    phrases: Tuple[str, ...] = ()
+    """``relevancy_<i>`` (H, W, 1) of each phrase at the scale its search chose over the view."""
+    per_scale: bool = False
+    """Also ``relevancy_scales_<i>`` (H, W, S) at every query scale, for callers that search with their own mask."""
+    part_of_object: bool = False
+    """With two phrases ``(object, part)``: ``relevancy_1`` is the part's relevancy on the object only (the
+    paper's conditional part query; see :func:`~lerftogo_method.viewer_query.object_region_in_view`)."""
+    min_accumulation: float = 0.05
+    """Rays below this opacity hit nothing and get no language (zeros)."""
+    ray_mask: Optional[Tensor] = None
+    """(H, W) bool: further restricts the rays that get language."""
+
+    @property
+    def wants_language(self) -> bool:
+        return self.dino or self.dino_pca or bool(self.phrases)
+
+
+@dataclass(frozen=True)
+class _Query:
+    """The current positives and their text embeddings, swapped as one object (renders run in other threads)."""
+
+    phrases: Tuple[str, ...]
+    positives: Optional[Tensor]
+    part_of_object: bool = False
+
+
+def weight_quantile_spread(weights: Float[Tensor, "*rays S 1"], ray_samples, low: float = 0.25,
+                           high: float = 0.75) -> Float[Tensor, "*rays 1"]:
+    """Distance along each ray between the ``low`` and ``high`` quantiles of its normalised weight distribution."""
+    steps = ((ray_samples.frustums.starts + ray_samples.frustums.ends) / 2)[..., 0]
+    cdf = torch.cumsum(weights[..., 0], dim=-1)
+    cdf = cdf / cdf[..., -1:].clamp_min(1e-10)
+    q = torch.tensor([low, high], device=weights.device).expand(*cdf.shape[:-1], 2).contiguous()
+    idx = torch.searchsorted(cdf.contiguous(), q, side="left").clamp(0, steps.shape[-1] - 1)
+    depths = torch.gather(steps, -1, idx)
+    return depths[..., 1:2] - depths[..., 0:1]
 
 
 def replace_hash_encodings(module: nn.Module) -> int:
@@ -92,7 +155,12 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     query_scales_m: Tuple[float, ...] = DEFAULT_QUERY_SCALES_M
     """Physical scales (metres) searched for a query's relevancy."""
     query_samples_per_ray: int = 8
-    """At query time the CLIP head runs on each ray's this many highest-weight samples only (0 = all)."""
+    """At query time the language heads run on each ray's this many highest-weight samples only (0 = all)."""
+    scale_search_rays: int = DEFAULT_MAX_SEARCH_POINTS
+    """A rendered relevancy searches every scale on an even subsample of this many rays (points, for a
+    relevancy at 3D points), then renders the chosen scale on every ray."""
+    language_chunk: int = 1 << 13
+    """Rays (or points) per batch through the language heads at inference."""
 
 
 class LerfTogoModel(NerfactoModel):
@@ -117,15 +185,18 @@ class LerfTogoModel(NerfactoModel):
         if self.clip_embed_dim:
             self.language_field = LanguageField(cfg.language, int(self.clip_embed_dim), self.scene_box.aabb,
                                                 spatial_distortion=self.field.spatial_distortion)
-        self.positives: List[str] = []
-        self._positive_embeds: Optional[Tensor] = None
-        self._negative_embeds: Optional[Tensor] = None
+        self._query = _Query((), None)
+        self._text_cache: Dict[str, Tensor] = {}
+        self._text_lock = threading.Lock()
         self.chosen_scales: Dict[str, float] = {}
+        self.last_render: Optional[Dict[str, float]] = None
+        """Size and seconds of the latest camera render (the viewer's status line reads it)."""
         self.dino_pca = StableDinoPca()
         self.viewer_query: Optional[ViewerQuery] = None
         if self.language_field is not None:  # the viewer collects ViewerElement attributes of the model
             self.viewer_query = ViewerQuery(self)
             self.query_box, self.query_button, self.query_status = self.viewer_query.elements
+            self.viewer_control = self.viewer_query.control  # the viewer sets it up (used to interrupt a render)
 
     def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
         groups = super().get_param_groups()
@@ -134,25 +205,43 @@ class LerfTogoModel(NerfactoModel):
         return groups
 
     # -- language queries -----------------------------------------------------------------
-    def _encode(self, phrases: List[str]) -> Tensor:
+    def _encode(self, phrases: Sequence[str]) -> Tensor:
+        """Text embeddings (N, D) on the model's device, each phrase encoded once per model."""
         if self.text_encoder is None:
             raise RuntimeError("no CLIP text encoder: the model was built without language features")
-        return self.text_encoder(list(phrases)).float().to(self.device)
+        with self._text_lock:
+            todo = [p for p in dict.fromkeys(phrases) if p not in self._text_cache]
+            if todo:
+                for p, e in zip(todo, self.text_encoder(list(todo)).float().to(self.device)):
+                    self._text_cache[p] = e
+            if not phrases:
+                return torch.zeros(0, int(self.clip_embed_dim or 0), device=self.device)
+            return torch.stack([self._text_cache[p] for p in phrases])
 
-    def set_positives(self, phrases: Sequence[str]) -> None:
-        """Phrases whose relevancy eval / viewer renders produce (``relevancy_<i>``), against the canonical negatives."""
-        self.positives = list(phrases)
+    @property
+    def positives(self) -> List[str]:
+        return list(self._query.phrases)
+
+    @property
+    def _positive_embeds(self) -> Optional[Tensor]:
+        return self._query.positives
+
+    def set_positives(self, phrases: Sequence[str], part_of_object: bool = False) -> None:
+        """Phrases whose relevancy camera renders produce (``relevancy_<i>``), against the canonical negatives.
+
+        ``part_of_object`` (two phrases, ``object; part``): ``relevancy_1`` is the part on the object only.
+        """
+        phrases = tuple(phrases)
+        if part_of_object and len(phrases) != 2:
+            raise ValueError(f"a part conditioned on an object needs two phrases (object, part), got {len(phrases)}")
+        embeds = self._encode(list(phrases)) if phrases else None
+        if phrases:
+            self._negatives()
+        self._query = _Query(phrases, embeds, part_of_object)
         self.chosen_scales = {}
-        if not self.positives:
-            self._positive_embeds = None
-            return
-        emb = self._encode(self.positives + list(CANONICAL_NEGATIVES))
-        self._positive_embeds, self._negative_embeds = emb[: len(self.positives)], emb[len(self.positives):]
 
     def _negatives(self) -> Tensor:
-        if self._negative_embeds is None:
-            self._negative_embeds = self._encode(list(CANONICAL_NEGATIVES))
-        return self._negative_embeds
+        return self._encode(list(CANONICAL_NEGATIVES))
 
     @torch.no_grad()
     def language_at_points(self, points: Tensor, scale_m: float) -> Tuple[Tensor, Tensor]:
@@ -163,23 +252,59 @@ class LerfTogoModel(NerfactoModel):
         return self.language_field.clip(feats, scale), self.language_field.dino(feats)
 
     @torch.no_grad()
-    def point_relevancy(self, points: Tensor, phrase: str, mask: Optional[Tensor] = None,
-                        scales: Optional[Sequence[float]] = None) -> ScaleSearchResult:
-        """Relevancy of ``phrase`` at 3D points, at the scale that activates most (within ``mask``, if given)."""
+    def dino_at_points(self, points: Float[Tensor, "N 3"]) -> Float[Tensor, "N 128"]:
+        """DINO at scene-space points (the CLIP head is not run)."""
         assert self.language_field is not None, "no language field"
-        feats = self.language_field.grid_features(points.to(self.device).float())
-        positive = self._encode([phrase])[0]
+        lf = self.language_field
+        pts = points.to(self.device).float()
+        return torch.cat([lf.dino(lf.grid_features(c)) for c in pts.split(self.config.language_chunk)]) if len(pts) \
+            else torch.zeros(0, lf.config.dino_dim, device=self.device)
 
-        def embed(s: float) -> Tensor:
-            return self.language_field.clip(feats, torch.full((*feats.shape[:-1], 1), s, device=feats.device))
+    def _relevancy_fn(self, feats: Tensor, weights: Optional[Tensor], positive: Tensor) -> Callable[[float, Optional[Tensor]], Tensor]:
+        """``(scale, index) -> relevancy`` of the rays (features (R, k, F) and weights (R, k, 1)) or points
+        (features (N, F), ``weights`` None) ``index`` (all when None), in batches of ``language_chunk``."""
+        lf = self.language_field
+        assert lf is not None
+        negatives = self._negatives()
 
-        return scale_search(embed, positive, self._negatives(), list(scales or self.config.query_scales_m),
-                            mask=None if mask is None else mask.to(feats.device))
+        def at(scale: float, index: Optional[Tensor]) -> Tensor:
+            f = feats if index is None else feats[index.to(feats.device)]
+            w = None if weights is None else (weights if index is None else weights[index.to(weights.device)])
+            out = []
+            for i in range(0, f.shape[0], self.config.language_chunk):
+                fc = f[i: i + self.config.language_chunk]
+                emb = lf.clip(fc, torch.full((*fc.shape[:-1], 1), scale, device=fc.device))
+                if w is not None:
+                    emb = render_clip(w[i: i + self.config.language_chunk], emb)
+                out.append(relevancy(emb, positive, negatives))
+            return torch.cat(out) if out else torch.zeros(0, device=feats.device)
+
+        return at
+
+    @torch.no_grad()
+    def point_relevancy(self, points: Tensor, phrase: str, mask: Optional[Tensor] = None,
+                        scales: Optional[Sequence[float]] = None,
+                        max_search_points: Optional[int] = -1) -> ScaleSearchResult:
+        """Relevancy of ``phrase`` at 3D points, at the scale that activates most (within ``mask``, if given).
+
+        Every scale is tried on an even subsample of ``max_search_points`` of the considered points (-1: the
+        config's ``scale_search_rays``; None: all of them), the chosen one on every point.
+        """
+        assert self.language_field is not None, "no language field"
+        lf = self.language_field
+        pts = points.to(self.device).float().reshape(-1, 3)
+        feats = torch.cat([lf.grid_features(c) for c in pts.split(self.config.language_chunk)]) if len(pts) \
+            else torch.zeros(0, lf.encoding.get_out_dim(), device=self.device)
+        limit = self.config.scale_search_rays if max_search_points == -1 else max_search_points
+        return subsampled_scale_search(self._relevancy_fn(feats, None, self._encode([phrase])[0]), len(pts),
+                                       list(scales or self.config.query_scales_m),
+                                       mask=None if mask is None else mask.reshape(-1).to(feats.device), max_search_points=limit)
 
     def language_active(self) -> bool:
         return self.language_field is not None and (not self.training or self.config.schedule.language_active(self.step))
 
     def _language_outputs(self, ray_bundle: RayBundle, ray_samples, weights: Tensor) -> Dict[str, Tensor]:
+        """Training: the language field rendered for every ray (CLIP at the supervising crop's scale, DINO)."""
         lf = self.language_field
         assert lf is not None
         weights = weights.detach()
@@ -194,35 +319,134 @@ class LerfTogoModel(NerfactoModel):
                 scale_m = meta["clip_crop_angle"][..., None, :] * dist / self.scene_units_per_metre
                 outputs["clip"] = render_clip(weights, lf.clip(feats, scale_m))
             return outputs
+        raise RuntimeError("inference renders language through render_camera, not per ray batch")
+
+    def _language_samples(self, ray_samples, weights: Tensor) -> Dict[str, Tensor]:
+        """Inference: each ray's ``query_samples_per_ray`` heaviest samples (positions, weights), for the
+        language pass that runs after the geometry of the whole view is known."""
+        weights = weights.detach()
+        positions = ray_samples.frustums.get_positions().detach()
         k = self.config.query_samples_per_ray
-        if k and k < weights.shape[-2]:  # queries: only the samples that carry the rendering
+        if k and k < weights.shape[-2]:
             top = torch.topk(weights[..., 0], k, dim=-1).indices
             weights = torch.gather(weights, -2, top[..., None])
             positions = torch.gather(positions, -2, top[..., None].expand(*top.shape, 3))
-        feats = lf.grid_features(positions)
-        outputs["dino"] = render_features(weights, lf.dino(feats))
-        if self._positive_embeds is not None:
-            scales = list(self.config.query_scales_m)
-            rendered = torch.stack([render_clip(weights, lf.clip(feats, torch.full((*feats.shape[:-1], 1), s, device=feats.device)))
-                                    for s in scales], dim=-2)  # (R, n_scales, D)
-            for i, positive in enumerate(self._positive_embeds):
-                outputs[f"relevancy_scales_{i}"] = relevancy(rendered, positive, self._negative_embeds)
-        return outputs
+        return {_SAMPLE_POSITIONS: positions, _SAMPLE_WEIGHTS: weights}
+
+    # -- camera renders -------------------------------------------------------------------
+    def viewer_attached(self) -> bool:
+        """True once ``ns-viewer`` (or ``ns-train --vis viewer``) has installed the query box."""
+        return self.viewer_query is not None and self.viewer_query.installed
+
+    def default_language_request(self) -> RenderRequest:
+        """What a nerfstudio camera render (viewer, ``ns-render``, eval images) adds: the current query's
+        relevancy, and the DINO colours while a viewer shows them; geometry only otherwise."""
+        q = self._query
+        return RenderRequest(dino_pca=self.language_field is not None and self.viewer_attached(), phrases=q.phrases,
+                               part_of_object=q.part_of_object)
 
     @torch.no_grad()
     def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle: RayBundle) -> Dict[str, Tensor]:
-        outputs = super().get_outputs_for_camera_ray_bundle(camera_ray_bundle)
-        for i, phrase in enumerate(self.positives):
-            key = f"relevancy_scales_{i}"
-            if key not in outputs:
-                continue
-            per_scale = outputs[key]  # (H, W, n_scales)
-            best = int(per_scale.reshape(-1, per_scale.shape[-1]).max(dim=0).values.argmax())
-            outputs[f"relevancy_{i}"] = per_scale[..., best: best + 1]
-            self.chosen_scales[phrase] = float(self.config.query_scales_m[best])
-        if "dino" in outputs:
-            outputs["dino_pca"] = self.dino_pca(outputs["dino"])
+        request = self.default_language_request()
+        viewer = self.viewer_query if self.viewer_attached() and request.phrases else None
+        if viewer is not None:
+            viewer.render_started(*camera_ray_bundle.origins.shape[:2])
+        outputs = self.render_camera(camera_ray_bundle, request)
+        if viewer is not None:
+            viewer.render_finished(self.last_render or {})
         return outputs
+
+    @torch.no_grad()
+    def render_camera(self, camera_ray_bundle: RayBundle, request: RenderRequest = RenderRequest()) -> Dict[str, Tensor]:
+        """Render an (H, W) ray bundle: geometry for every ray, then the language ``request`` asks for.
+
+        Returns (H, W, C) tensors: ``rgb``, ``depth``, ``accumulation`` (and ``normals`` when predicted), plus
+        ``dino``, ``dino_pca``, ``relevancy_<i>``, ``relevancy_scales_<i>`` as requested (zeros on rays without
+        language). Relevancy is of ``request.phrases`` (encoded on first use), independent of ``set_positives``.
+        """
+        t0 = time.perf_counter()
+        h, w = camera_ray_bundle.origins.shape[:2]
+        n = h * w
+        input_device = camera_ray_bundle.directions.device
+        language = request.wants_language and self.language_field is not None
+        lists: Dict[str, List[Tensor]] = defaultdict(list)
+        for start in range(0, n, self.config.eval_num_rays_per_chunk):
+            bundle = camera_ray_bundle.get_row_major_sliced_ray_bundle(start, start + self.config.eval_num_rays_per_chunk)
+            bundle = bundle.to(self.device)
+            if self.collider is not None:
+                bundle = self.collider(bundle)
+            for key, value in self.get_outputs(bundle, language_samples=language, depth_spread=request.depth_spread).items():
+                if isinstance(value, Tensor):
+                    lists[key].append(value if key.startswith("_") else value.to(input_device))
+        flat = {key: torch.cat(values) for key, values in lists.items()}
+        positions, weights = flat.pop(_SAMPLE_POSITIONS, None), flat.pop(_SAMPLE_WEIGHTS, None)
+        outputs = {key: value.view(h, w, -1) for key, value in flat.items()}
+        t_geometry = time.perf_counter() - t0
+        if language and positions is not None:
+            hit = flat["accumulation"][:, 0] > request.min_accumulation
+            if request.ray_mask is not None:
+                hit &= request.ray_mask.reshape(-1).to(hit.device)
+            rays = torch.nonzero(hit).reshape(-1)
+            for key, value in self._render_language(positions[rays.to(positions.device)], weights[rays.to(weights.device)],
+                                                    rays, (h, w), request).items():
+                outputs[key] = value.to(input_device)
+        self.last_render = {"height": float(h), "width": float(w), "seconds": time.perf_counter() - t0,
+                            "geometry_seconds": t_geometry}
+        return outputs
+
+    def _render_language(self, positions: Float[Tensor, "R k 3"], weights: Float[Tensor, "R k 1"], rays: Tensor,
+                         size: Tuple[int, int], request: RenderRequest) -> Dict[str, Tensor]:
+        """Language outputs of the rays ``rays`` (flat indices into the (H, W) view), as (H, W, C) images."""
+        lf = self.language_field
+        assert lf is not None
+        h, w = size
+        n = h * w
+        rays = rays.to(self.device)
+
+        def image(values: Tensor) -> Tensor:
+            full = torch.zeros(n, *values.shape[1:], dtype=values.dtype, device=values.device)
+            full[rays.to(values.device)] = values
+            return full.view(h, w, -1)
+
+        chunk = self.config.language_chunk
+        feats = torch.cat([lf.grid_features(p) for p in positions.split(chunk)]) if len(positions) else \
+            torch.zeros(0, *positions.shape[1:-1], lf.encoding.get_out_dim(), device=self.device)
+        out: Dict[str, Tensor] = {}
+        if request.dino or request.dino_pca:
+            dino = torch.cat([render_features(wc, lf.dino(fc)) for fc, wc in zip(feats.split(chunk), weights.split(chunk))]) \
+                if len(feats) else torch.zeros(0, lf.config.dino_dim, device=self.device)
+            dino_image = image(dino)
+            if request.dino:
+                out["dino"] = dino_image
+            if request.dino_pca:
+                out["dino_pca"] = self.dino_pca(dino_image) if len(dino) else torch.zeros(h, w, 3, device=self.device)
+        if not request.phrases or len(rays) == 0:
+            for i, _ in enumerate(request.phrases):
+                out[f"relevancy_{i}"] = torch.zeros(h, w, 1, device=self.device)
+            return out
+        scales = list(self.config.query_scales_m)
+        embeds = self._encode(list(request.phrases))
+        object_region: Optional[Tensor] = None
+        for i, phrase in enumerate(request.phrases):
+            rel_fn = self._relevancy_fn(feats, weights, embeds[i])
+            conditioned = request.part_of_object and i == 1 and object_region is not None
+            if conditioned and not bool(object_region.any()):  # the object is not in this view: no part on it
+                out[f"relevancy_{i}"] = torch.zeros(h, w, 1, device=self.device)
+                continue
+            mask = object_region if conditioned else None
+            result = subsampled_scale_search(rel_fn, len(rays), scales, mask=mask, max_search_points=self.config.scale_search_rays)
+            self.chosen_scales[phrase] = result.scale
+            rel = result.relevancy
+            if conditioned:
+                rel = torch.where(object_region, rel, torch.zeros_like(rel))
+            out[f"relevancy_{i}"] = image(rel[:, None])
+            if request.per_scale:
+                out[f"relevancy_scales_{i}"] = image(torch.stack([rel_fn(float(s), None) for s in scales], dim=-1))
+            if request.part_of_object and i == 0:
+                region = object_region_in_view(out["relevancy_0"][..., 0], image(torch.ones(len(rays), 1, dtype=torch.bool,
+                                                                                         device=self.device))[..., 0])
+                object_region = region.reshape(-1)[rays.to(region.device)]
+        return out
 
     # -- schedule -------------------------------------------------------------------------
     def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
@@ -238,7 +462,10 @@ class LerfTogoModel(NerfactoModel):
         return self.config.depth_ranking_mult * self.config.schedule.depth_weight(step)
 
     # -- forward --------------------------------------------------------------------------
-    def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor]:
+    def get_outputs(self, ray_bundle: RayBundle, language_samples: bool = False, depth_spread: bool = False) -> Dict[str, Tensor]:
+        """Nerfacto's outputs (+ the language field while training). In eval mode only rgb, depth and
+        accumulation; ``language_samples`` adds each ray's heaviest samples for :meth:`render_camera`,
+        ``depth_spread`` the interquartile range of its weight distribution."""
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
         ray_samples, weights_list, ray_samples_list = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
@@ -257,8 +484,9 @@ class LerfTogoModel(NerfactoModel):
         outputs: Dict[str, Tensor] = {
             "rgb": self.renderer_rgb(rgb=field_outputs[FieldHeadNames.RGB], weights=weights),
             "accumulation": self.renderer_accumulation(weights=weights),
-            "expected_depth": self.renderer_expected_depth(weights=weights, ray_samples=ray_samples),
         }
+        if self.training:  # the depth-ranking loss's depth; not an inference output
+            outputs["expected_depth"] = self.renderer_expected_depth(weights=weights, ray_samples=ray_samples)
         with torch.no_grad():
             outputs["depth"] = self.renderer_depth(weights=weights, ray_samples=ray_samples)
         if self.config.predict_normals:
@@ -280,10 +508,16 @@ class LerfTogoModel(NerfactoModel):
             outputs["ray_samples_list"] = ray_samples_list  # type: ignore[assignment]
             if ray_bundle.metadata is not None and "directions_norm" in ray_bundle.metadata:
                 outputs["directions_norm"] = ray_bundle.metadata["directions_norm"]
-        if self.language_active():
-            outputs.update(self._language_outputs(ray_bundle, ray_samples, weights))
-        for i in range(self.config.num_proposal_iterations):
-            outputs[f"prop_depth_{i}"] = self.renderer_depth(weights=weights_list[i], ray_samples=ray_samples_list[i])
+        if self.training:
+            if self.language_active():
+                outputs.update(self._language_outputs(ray_bundle, ray_samples, weights))
+            for i in range(self.config.num_proposal_iterations):
+                outputs[f"prop_depth_{i}"] = self.renderer_depth(weights=weights_list[i], ray_samples=ray_samples_list[i])
+        else:
+            if language_samples:
+                outputs.update(self._language_samples(ray_samples, weights))
+            if depth_spread:
+                outputs["depth_spread"] = weight_quantile_spread(weights, ray_samples)
         return outputs
 
     # -- losses ---------------------------------------------------------------------------

@@ -9,6 +9,10 @@ is relevant only if it beats *every* generic phrase. Values lie in (0, 1); 0.5 m
 Scale search: CLIP semantics depend on how much context a crop holds, so a query is evaluated at a
 grid of physical scales and the scale with the highest activation wins (the maximum over the points
 considered — an optional mask restricts them, which is how a part query is conditioned on an object).
+:func:`subsampled_scale_search` runs that search on an even subsample of the considered points and then
+only the chosen scale on all of them: the activation is a maximum over many similar points (an object's
+surface), which a few thousand of them estimate well, and a 30-scale search then costs about what two
+full-resolution scales do.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional, Sequence, Tuple
 
 import torch
-from jaxtyping import Bool, Float
+from jaxtyping import Bool, Float, Int
 from torch import Tensor
 
 CANONICAL_NEGATIVES: Tuple[str, ...] = ("object", "things", "stuff", "texture")
@@ -74,3 +78,47 @@ def scale_search(
             best = (float(s), act, rel)
     assert best is not None
     return ScaleSearchResult(relevancy=best[2], scale=best[0], activation=best[1], per_scale_activation=torch.tensor(activations))
+
+
+DEFAULT_MAX_SEARCH_POINTS = 4096
+"""Points (or rays) the subsampled scale search evaluates every scale on."""
+
+
+def search_subset(num_points: int, mask: Optional[Bool[Tensor, "N"]] = None,
+                  max_points: Optional[int] = DEFAULT_MAX_SEARCH_POINTS) -> Tuple[Int[Tensor, "M"], Int[Tensor, "K"]]:
+    """(considered, subset): indices of the points the search considers (``mask``'s, or all), and of an
+    even thinning of them to at most ``max_points`` (every k-th in order: deterministic, and a regular
+    lattice on a raster-ordered image)."""
+    device = mask.device if mask is not None else None
+    considered = torch.arange(num_points, device=device) if mask is None else torch.nonzero(mask.reshape(-1)).reshape(-1)
+    if considered.numel() == 0:
+        raise ValueError("the mask selects no points")
+    subset = considered
+    if max_points is not None and considered.numel() > max_points:
+        subset = considered[torch.linspace(0, considered.numel() - 1, int(max_points), device=considered.device).round().long()]
+    return considered, subset
+
+
+def subsampled_scale_search(
+    relevancy_at_scale: Callable[[float, Optional[Int[Tensor, "K"]]], Float[Tensor, "*bs"]],
+    num_points: int,
+    scales: Sequence[float],
+    mask: Optional[Bool[Tensor, "N"]] = None,
+    max_search_points: Optional[int] = DEFAULT_MAX_SEARCH_POINTS,
+) -> ScaleSearchResult:
+    """LERF's scale search with every scale evaluated on a subsample only.
+
+    ``relevancy_at_scale(s, index)`` returns the relevancy at scale ``s`` of the points ``index`` (all
+    ``num_points`` when ``index`` is None). The scale whose maximum over the subsample of ``mask``'s points
+    is highest wins; the relevancy of every point is then computed at that scale alone, and ``activation``
+    is its maximum over all of ``mask``'s points. ``max_search_points=None`` searches on every point.
+    """
+    if len(scales) == 0:
+        raise ValueError("scale search needs at least one scale")
+    considered, subset = search_subset(num_points, mask, max_search_points)
+    activations = torch.stack([relevancy_at_scale(float(s), subset).reshape(-1).max() for s in scales]).float().cpu()
+    best = int(activations.argmax())
+    full = relevancy_at_scale(float(scales[best]), None).reshape(-1)
+    activation = float(full[considered.to(full.device)].max())
+    return ScaleSearchResult(relevancy=full, scale=float(scales[best]), activation=activation,
+                             per_scale_activation=activations)

@@ -6,12 +6,22 @@ attributes of the model into its "Custom Elements" panel. A model with a languag
 * a text box for ``object; part`` (or one phrase);
 * a "Run query" button — the submit: viser's text input reports every keystroke, and running a
   CLIP scale search per keystroke would stall a CPU viewer, so the query runs on the button;
-* a read-only status line naming the outputs (``relevancy_0: blue mug | relevancy_1: handle``) or the
-  reason a query was refused.
+* a status line (markdown, so it wraps instead of being cut off) naming the outputs
+  (``relevancy_0: blue mug | relevancy_1: handle on blue mug``), the state of the render, or the reason
+  a query was refused.
 
 Submitting calls :meth:`ViewerQuery.submit`, which parses the text (:func:`parse_query`), calls
 ``model.set_positives`` so that renders gain ``relevancy_<i>`` (offered by the viewer's output
 dropdown beside rgb/depth), and resets the DINO PCA. An empty query clears the relevancy outputs.
+With ``object; part``, ``relevancy_1`` is the part *on that object* (the paper's conditional part query;
+in a view: :func:`object_region_in_view`), not the part wherever it appears.
+
+Staying responsive: nerfstudio runs element callbacks under the lock its render thread holds for a
+whole frame, so a callback pressed during a slow render would wait for it (minutes at a high *Max res*
+on a CPU). The button therefore also has a callback outside that lock, run first, which sets the status
+to "running…" and interrupts the render in progress; the query itself then runs under the lock, and
+nerfstudio's re-render is progressive (a coarse frame, then *Max res*). Each finished frame writes its
+size and time to the status line, with a hint to lower *Max res* when a full frame would be slow.
 
 ``dino_pca`` (:class:`StableDinoPca`): the rendered 128-d DINO as RGB in [0, 1], the first three
 principal components fitted on the first render after a reset (each query) and then kept, so colours
@@ -20,13 +30,13 @@ do not flicker as the camera moves (nerfstudio's own ``pca`` colormap refits on 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, List, Optional, Tuple
+from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
-from jaxtyping import Float
+from jaxtyping import Bool, Float
 from nerfstudio.utils.rich_utils import CONSOLE
-from nerfstudio.viewer.viewer_elements import ViewerButton, ViewerText
+from nerfstudio.viewer.viewer_elements import ViewerButton, ViewerControl, ViewerElement, ViewerText
 from torch import Tensor
 
 from lerftogo_method.features.pca import fit_pca
@@ -37,6 +47,8 @@ if TYPE_CHECKING:
 QUERY_SEPARATOR = ";"
 MAX_QUERY_PHRASES = 2
 """``object; part``: the object phrase, then optionally the part phrase."""
+SLOW_FRAME_S = 10.0
+"""A full-resolution frame slower than this gets the hint to lower *Max res*."""
 
 
 class QueryError(ValueError):
@@ -61,10 +73,35 @@ def parse_query(text: str, max_phrases: int = MAX_QUERY_PHRASES) -> List[str]:
 
 
 def describe_outputs(phrases: List[str]) -> str:
-    """The status line: which ``relevancy_<i>`` output shows which phrase."""
+    """The status line: which ``relevancy_<i>`` output shows which phrase (a part: on its object)."""
     if not phrases:
         return "no query: relevancy outputs cleared"
-    return " | ".join(f"relevancy_{i}: {p}" for i, p in enumerate(phrases))
+    names = list(phrases) if len(phrases) < 2 else [phrases[0], f"{phrases[1]} on {phrases[0]}"]
+    return " | ".join(f"relevancy_{i}: {p}" for i, p in enumerate(names))
+
+
+def object_region_in_view(object_relevancy: Float[Tensor, "H W"], valid: Bool[Tensor, "H W"]) -> Bool[Tensor, "H W"]:
+    """The pixels of the queried object in one rendered view, for a part query conditioned on it.
+
+    The object's best pixel, grown over the 8-connected pixels whose relevancy is at least halfway from
+    0.5 (no closer to the phrase than the canonical negatives) to that best value: one object, not every
+    object that resembles the phrase elsewhere in the view. Empty when nothing beats 0.5.
+    """
+    from scipy import ndimage
+
+    rel = object_relevancy.detach().float().cpu().numpy()
+    ok = valid.detach().cpu().numpy().astype(bool)
+    region = np.zeros(rel.shape, dtype=bool)
+    if not ok.any():
+        return torch.from_numpy(region).to(object_relevancy.device)
+    best_value = float(rel[ok].max())
+    if best_value <= 0.5:
+        return torch.from_numpy(region).to(object_relevancy.device)
+    candidates = ok & (rel >= 0.5 + 0.5 * (best_value - 0.5))
+    labels, _ = ndimage.label(candidates, structure=np.ones((3, 3), dtype=bool))
+    best = np.unravel_index(int(np.argmax(np.where(ok, rel, -np.inf))), rel.shape)
+    region = labels == labels[best]
+    return torch.from_numpy(region).to(object_relevancy.device)
 
 
 @torch.no_grad()
@@ -77,31 +114,96 @@ def run_query(model: "LerfTogoModel", text: str) -> List[str]:
     if phrases and model.language_field is None:
         raise QueryError("this model has no language field (it was trained geometry-only)")
     try:
-        model.set_positives(phrases)
+        model.set_positives(phrases, part_of_object=len(phrases) == 2)
     except RuntimeError as err:  # no text encoder
         raise QueryError(str(err)) from err
     model.dino_pca.reset()
     return phrases
 
 
+def _markdown_text(text: str) -> str:
+    """``text`` shown literally in markdown (phrases may hold ``*``, ``_`` …)."""
+    return "".join(f"\\{c}" if c in "\\`*_{}[]()#+-.!|<>" else c for c in text)
+
+
+class StatusLine(ViewerElement[str]):
+    """A read-only line of text that wraps (viser markdown): a disabled text box cuts long text off."""
+
+    def __init__(self, name: str, default_value: str) -> None:
+        super().__init__(name)
+        self._value = default_value
+
+    def _create_gui_handle(self, viser_server) -> None:
+        self.gui_handle = viser_server.gui.add_markdown(self._content(self._value))
+
+    def install(self, viser_server) -> None:
+        self._create_gui_handle(viser_server)
+
+    def _content(self, value: str) -> str:
+        return f"**{_markdown_text(self.name)}:** {_markdown_text(value)}"
+
+    @property
+    def value(self) -> str:
+        return self._value
+
+    @value.setter
+    def value(self, value: str) -> None:
+        self._value = value
+        if self.gui_handle is not None:
+            self.gui_handle.content = self._content(value)  # type: ignore[union-attr]
+
+
+class _RunQueryButton(ViewerButton):
+    """A button with a second callback, ``on_press``, that runs before ``cb_hook`` and outside the lock
+    nerfstudio wraps ``cb_hook`` in (see the module docstring)."""
+
+    def __init__(self, name: str, cb_hook: Callable[[ViewerButton], Any], on_press: Callable[[], None]) -> None:
+        super().__init__(name, cb_hook=cb_hook)
+        self.on_press = on_press
+
+    def install(self, viser_server) -> None:
+        self._create_gui_handle(viser_server)
+        assert self.gui_handle is not None
+        self.gui_handle.on_click(lambda _: self.on_press())  # viser runs a button's callbacks in order
+        self.gui_handle.on_click(lambda _: self.cb_hook(self))
+
+
 class ViewerQuery:
     """The query box, its submit button and status line, bound to one model.
 
-    The model keeps the three elements as attributes (that is where the viewer finds them); this object
-    keeps the callback. Create it only for a model with a language field.
+    The model keeps the elements as attributes (that is where the viewer finds them); this object keeps the
+    callbacks. Create it only for a model with a language field. ``control`` is nerfstudio's handle on the
+    viewer (set up by the viewer), used to interrupt a render in progress.
     """
 
     def __init__(self, model: "LerfTogoModel", default_query: str = "") -> None:
         self._model = model
         self.text = ViewerText("Query (object; part)", default_query,
                                hint="One phrase, or 'object; part'; press 'Run query'. Empty clears.")
-        self.button = ViewerButton("Run query", cb_hook=lambda _: self.submit(self.text.value))
-        self.status = ViewerText("Query status", "no query", disabled=True,
-                                 hint="Which relevancy_<i> output shows which phrase")
+        self.button = _RunQueryButton("Run query", cb_hook=lambda _: self.submit(self.text.value), on_press=self.pressed)
+        self.status = StatusLine("Query status", "no query")
+        self.control = ViewerControl()
+        self._phrases: List[str] = []
 
     @property
-    def elements(self) -> Tuple[ViewerText, ViewerButton, ViewerText]:
+    def elements(self) -> Tuple[ViewerText, ViewerButton, StatusLine]:
         return self.text, self.button, self.status
+
+    @property
+    def installed(self) -> bool:
+        """True once a viewer has installed the elements (only then do renders report to the status line)."""
+        return self.text.gui_handle is not None
+
+    def _viewer(self):
+        return getattr(self.control, "viewer", None)
+
+    def pressed(self) -> None:
+        """First, outside the render lock: show that the query runs and interrupt the frame in progress."""
+        text = " ".join(str(self.text.value).split())
+        self.status.value = f"running: {text!r}…" if text else "clearing the query…"
+        viewer = self._viewer()
+        if viewer is not None:
+            viewer._trigger_rerender()  # a "move": nerfstudio interrupts a full-resolution frame in progress
 
     def submit(self, text: str) -> List[str]:
         """The button's callback: run ``text`` as the model's query; a bad query only updates the status.
@@ -114,8 +216,39 @@ class ViewerQuery:
             self.status.value = f"error: {err}"
             CONSOLE.print(f"[bold yellow]Query not run:[/bold yellow] {err}")
             return []
-        self.status.value = describe_outputs(phrases)
+        self._phrases = phrases
+        self.status.value = f"running: {describe_outputs(phrases)}, coarse frame first…" if phrases and self.installed \
+            else describe_outputs(phrases)
         return phrases
+
+    def _max_res(self) -> Optional[int]:
+        viewer = self._viewer()
+        try:
+            return int(viewer.control_panel.max_res) if viewer is not None else None
+        except AttributeError:
+            return None
+
+    def render_started(self, height: int, width: int) -> None:
+        """Called by the model as a frame with relevancy starts (render thread)."""
+        if self._phrases:
+            self.status.value = f"running: {describe_outputs(self._phrases)}, rendering {width}x{height} px…"
+
+    def render_finished(self, info: Dict[str, float]) -> None:
+        """Called by the model as a frame with relevancy is done: what it showed, how long it took, and a
+        hint to lower *Max res* when a full-resolution frame is slow."""
+        if not self._phrases or not info:
+            return
+        h, w, seconds = int(info["height"]), int(info["width"]), float(info["seconds"])
+        line = f"{describe_outputs(self._phrases)} ({w}x{h} px in {seconds:.1f} s)"
+        max_res = self._max_res()
+        if max_res is not None and seconds > 0:
+            aspect = w / max(h, 1)
+            full_rays = max_res * max_res * min(aspect, 1.0 / aspect)
+            full_s = seconds * full_rays / max(w * h, 1)
+            if full_s > SLOW_FRAME_S:
+                line += (f"; a {max_res}-px frame takes about {full_s:.0f} s here: lower Max res "
+                         f"(Render options) for faster updates")
+        self.status.value = line
 
 
 class StableDinoPca:

@@ -1,0 +1,190 @@
+"""The scene cloud: depth normals, the grazing and multi-view rules, and the cache beside the model.
+
+All on an analytic scene (a table plane with a box on it, seen by four cameras), so each rule can be
+checked against exact geometry in well under a second.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import List, Optional, Tuple
+
+import numpy as np
+import pytest
+
+from grasping.planner import look_at_opencv
+from grasping.scene import SceneView, VirtualCamera
+from grasping.scene_cloud import (SceneCloudConfig, cached_scene_cloud, cloud_from_views, consistent_points,
+                                  depth_normals, render_cloud_views)
+
+BOX_LO, BOX_HI = np.array([-0.04, -0.04, 0.0]), np.array([0.04, 0.04, 0.12])
+
+
+def _ray_box(origins: np.ndarray, dirs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - origins) / dirs, (hi - origins) / dirs
+    near = np.nanmax(np.minimum(t1, t2), axis=-1)
+    far = np.nanmin(np.maximum(t1, t2), axis=-1)
+    return np.where((far >= near) & (far > 0), np.maximum(near, 0), np.inf)
+
+
+@dataclass
+class BoxOnTable:
+    """A 0.6 m table (z = 0) with an 8 x 8 x 12 cm box, exact depth; ``floater`` adds a 4 cm patch 5 cm above the
+    table in front of camera 0 only (what a NeRF floater looks like to the other views: empty space)."""
+
+    floater: bool = False
+    name: str = "box-on-table"
+    renders: int = 0
+    cloud_cache_path: Optional[Path] = None
+    cloud_source_path: Optional[Path] = None
+    cams: List[VirtualCamera] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        for az in (0.0, 90.0, 180.0, 270.0):
+            a, el = math.radians(az), math.radians(50.0)
+            eye = 0.45 * np.array([math.cos(el) * math.cos(a), math.cos(el) * math.sin(a), math.sin(el)])
+            self.cams.append(VirtualCamera.from_fov(look_at_opencv(eye, np.zeros(3)), 96, 72, 50.0))
+
+    def training_cameras(self) -> List[VirtualCamera]:
+        return list(self.cams)
+
+    def workspace(self):
+        return np.array([-0.3, -0.3, -0.01]), np.array([0.3, 0.3, 0.3])
+
+    def render(self, camera: VirtualCamera, phrases=(), with_dino: bool = True) -> SceneView:
+        self.renders += 1
+        h, w = camera.height, camera.width
+        d = camera.pixel_directions().reshape(-1, 3)
+        unit = d / np.linalg.norm(d, axis=1, keepdims=True)
+        o = np.broadcast_to(camera.position, unit.shape)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_table = np.where(unit[:, 2] < 0, -o[:, 2] / unit[:, 2], np.inf)
+        t_table = np.where(np.all(np.abs(o[:, :2] + t_table[:, None] * unit[:, :2]) <= 0.3, axis=1), t_table, np.inf)
+        t = np.minimum(t_table, _ray_box(o, unit, BOX_LO, BOX_HI))
+        if self.floater and np.allclose(camera.c2w, self.cams[0].c2w):
+            patch = _ray_box(o, unit, np.array([0.11, -0.02, 0.05]), np.array([0.15, 0.02, 0.052]))
+            t = np.minimum(t, patch)
+        valid = np.isfinite(t)
+        ts = np.where(valid, t, 0.0)
+        points = (o + unit * ts[:, None]).reshape(h, w, 3)
+        depth = (ts * (unit @ camera.c2w[:3, 2])).reshape(h, w)
+        return SceneView(camera=camera, rgb=np.full((h, w, 3), 0.5, np.float32), depth=depth, points=points,
+                         valid=valid.reshape(h, w))
+
+
+def _surface_distance(p: np.ndarray) -> np.ndarray:
+    """Distance of points to the table top or the cube (points on or above the table)."""
+    table = np.abs(p[:, 2])
+    q = np.maximum(np.maximum(BOX_LO - p, p - BOX_HI), 0.0)
+    inside = np.all((p >= BOX_LO) & (p <= BOX_HI), axis=1)
+    box = np.where(inside, 0.0, np.linalg.norm(q, axis=1))
+    on_face = np.min(np.abs(np.concatenate([p - BOX_LO, BOX_HI - p], axis=1)), axis=1)
+    box = np.where(inside, on_face, box)
+    return np.minimum(table, box)
+
+
+def test_depth_normals_are_the_surface_normals_facing_the_camera():
+    scene = BoxOnTable()
+    view = scene.render(scene.cams[0])
+    n, has = depth_normals(view)
+    p = view.points
+
+    def interior(m: np.ndarray) -> np.ndarray:  # the pixel and its 4 neighbours on the same face
+        out = m.copy()
+        out[1:] &= m[:-1]
+        out[:-1] &= m[1:]
+        out[:, 1:] &= m[:, :-1]
+        out[:, :-1] &= m[:, 1:]
+        return out
+
+    on_table = has & interior(view.valid & (np.abs(p[..., 2]) < 1e-6))
+    on_top = has & interior(view.valid & (np.abs(p[..., 2] - 0.12) < 1e-6))
+    assert on_table.sum() > 100 and on_top.sum() > 5
+    assert np.all(n[on_table] @ np.array([0, 0, 1.0]) > 0.999)
+    assert np.all(n[on_top] @ np.array([0, 0, 1.0]) > 0.999)
+    assert np.all(np.einsum("hwc,hwc->hw", n, scene.cams[0].position - p)[has] > 0)  # facing the camera
+
+
+def _with_flying_pixels(view: SceneView) -> Tuple[SceneView, np.ndarray]:
+    """The view with its depth blurred across silhouettes, as a NeRF's median depth is: each pixel right of
+    a depth jump gets the mean depth of itself and its left neighbour (a point on neither surface)."""
+    z = view.depth
+    left = np.roll(z, 1, axis=1)
+    edge = view.valid & np.roll(view.valid, 1, axis=1) & (np.abs(z - left) > 0.01)
+    edge[:, 0] = False
+    blurred = np.where(edge, 0.5 * (z + left), z)
+    ray = view.points - view.camera.position
+    points = np.where(edge[..., None], view.camera.position + ray * (blurred / np.where(z > 0, z, 1))[..., None], view.points)
+    return replace(view, points=points, depth=blurred), edge
+
+
+def test_grazing_and_consistency_rules_drop_flying_pixels_at_silhouettes():
+    scene = BoxOnTable()
+    views, edges = zip(*[_with_flying_pixels(v) for v in render_cloud_views(scene)])
+    flying = np.concatenate([_surface_distance(v.points[e]) > 0.01 for v, e in zip(views, edges)])
+    assert flying.sum() > 20
+    plain = replace(SceneCloudConfig().cleanup, sor_k=0, radius_min_neighbors=0, voxel_size=0)
+    off = cloud_from_views(scene, list(views), SceneCloudConfig(max_view_angle_deg=90.0, min_confirming_views=0, cleanup=plain))
+    on = cloud_from_views(scene, list(views), SceneCloudConfig(cleanup=plain))
+    off_surface = lambda c: int((_surface_distance(c.points) > 0.01).sum())  # noqa: E731  (the consistency tolerance)
+    assert off_surface(off) >= flying.sum()
+    assert off_surface(on) <= 0.05 * off_surface(off)
+    assert len(on) > 0.8 * len(off)  # the surfaces themselves stay
+    # Silhouettes with a large jump are caught by the grazing rule alone, in every single view.
+    grazing = cloud_from_views(scene, list(views), SceneCloudConfig(min_confirming_views=0, cleanup=plain))
+    assert off_surface(grazing) < 0.7 * off_surface(off)
+
+
+def test_multi_view_consistency_removes_a_floater_seen_by_one_view():
+    scene = BoxOnTable(floater=True)
+    views = render_cloud_views(scene)
+    raw = np.concatenate([v.points[v.valid] for v in views])
+    source = np.concatenate([np.full(int(v.valid.sum()), i) for i, v in enumerate(views)])
+    keep = consistent_points(raw, source, views, tolerance=0.01, min_confirming=1)
+    floating = _surface_distance(raw) > 0.02
+    assert floating.sum() > 20
+    assert not keep[floating].any()
+    assert keep[~floating].mean() > 0.9  # the real surfaces are confirmed by the other views
+    cloud = cloud_from_views(scene, views)
+    assert (_surface_distance(cloud.points) > 0.01).mean() < 0.01
+    # The normals of the cleaned cloud face up on the table, out of the cube on its sides.
+    table = cloud.points[:, 2] < 0.002
+    assert np.median(cloud.normals[table, 2]) > 0.99
+
+
+def test_cloud_is_cached_beside_its_source_and_rebuilt_when_stale(tmp_path: Path):
+    source = tmp_path / "step-000000600.ckpt"
+    source.write_bytes(b"weights")
+    scene = BoxOnTable(cloud_cache_path=tmp_path / "scene_cloud.npz", cloud_source_path=source)
+    first, loaded = cached_scene_cloud(scene)
+    renders = scene.renders
+    assert not loaded and renders == len(scene.cams) and scene.cloud_cache_path.is_file()
+    second, loaded = cached_scene_cloud(scene)
+    assert loaded and scene.renders == renders  # nothing rendered
+    for a, b in ((first.points, second.points), (first.colors, second.colors), (first.normals, second.normals)):
+        np.testing.assert_array_equal(a, b)
+    # Other settings: rebuilt. A retrained model (the checkpoint rewritten): rebuilt.
+    _, loaded = cached_scene_cloud(scene, SceneCloudConfig(consistency_tolerance=0.02))
+    assert not loaded and scene.renders == 2 * renders
+    source.write_bytes(b"new weights")
+    os.utime(source, ns=(source.stat().st_atime_ns, source.stat().st_mtime_ns + 10**9))
+    _, loaded = cached_scene_cloud(scene)
+    assert not loaded and scene.renders == 3 * renders
+    _, loaded = cached_scene_cloud(scene)
+    assert loaded
+    # A damaged cache file is rebuilt, not trusted.
+    scene.cloud_cache_path.write_bytes(b"not a cloud")
+    _, loaded = cached_scene_cloud(scene)
+    assert not loaded and np.load(scene.cloud_cache_path)["points"].shape == first.points.shape
+
+
+def test_unwritable_cache_folder_only_costs_a_rebuild(tmp_path: Path):
+    source = tmp_path / "model.ckpt"
+    source.write_bytes(b"w")
+    scene = BoxOnTable(cloud_cache_path=tmp_path / "missing-folder" / "scene_cloud.npz", cloud_source_path=source)
+    cloud, loaded = cached_scene_cloud(scene)
+    assert not loaded and len(cloud) > 0 and not scene.cloud_cache_path.exists()
