@@ -34,3 +34,42 @@ def test_scale_search_picks_the_most_activated_scale_within_the_mask():
     assert masked.relevancy.shape == (2,)  # relevancy is returned for every point
     with pytest.raises(ValueError):
         scale_search(lambda s: table[s], pos, negs, [1.0], mask=torch.tensor([False, False]))
+
+
+def test_subsampled_scale_search_agrees_with_the_exhaustive_search_at_a_fraction_of_the_cost():
+    from lerftogo_method.relevancy import search_subset, subsampled_scale_search
+
+    g = torch.Generator().manual_seed(0)
+    n, dim, scales = 20_000, 16, [0.01 * (i + 1) for i in range(12)]
+    pos = torch.nn.functional.normalize(torch.randn(dim, generator=g), dim=0)
+    negs = torch.nn.functional.normalize(torch.randn(4, dim, generator=g), dim=-1)
+    noise = {s: torch.randn(n, dim, generator=g) for s in scales}
+    # A 2 % patch of points (an object) looks like the phrase most at scale 0.07, less at its neighbours.
+    patch = torch.zeros(n, dtype=torch.bool)
+    patch[5000:5400] = True
+    background = 2.0 * negs[torch.arange(n) % 4]  # the rest of the scene reads as the canonical negatives
+    table = {s: background + 0.3 * noise[s] + patch[:, None] * pos * 6.0 * math.exp(-((s - 0.07) / 0.02) ** 2)
+             for s in scales}
+    sizes = []
+
+    def rel_at(s, index):
+        e = table[s] if index is None else table[s][index]
+        sizes.append(len(e))
+        return relevancy(e, pos, negs)
+
+    exhaustive = scale_search(lambda s: table[s], pos, negs, scales)
+    fast = subsampled_scale_search(rel_at, n, scales, max_search_points=1000)
+    assert fast.scale == exhaustive.scale == 0.07
+    assert torch.allclose(fast.relevancy, exhaustive.relevancy)
+    assert fast.activation == pytest.approx(exhaustive.activation)
+    assert sizes == [1000] * len(scales) + [n]  # every scale on the subsample, the chosen one on all
+    # A mask restricts both the search and the activation; the subset is an even, deterministic thinning.
+    mask = torch.zeros(n, dtype=torch.bool)
+    mask[:4000] = True
+    considered, subset = search_subset(n, mask, 1000)
+    assert len(considered) == 4000 and len(subset) == 1000 and bool(mask[subset].all())
+    assert torch.equal(subset, search_subset(n, mask, 1000)[1])
+    masked = subsampled_scale_search(rel_at, n, scales, mask=mask, max_search_points=1000)
+    assert masked.activation == pytest.approx(float(masked.relevancy[:4000].max()))
+    with pytest.raises(ValueError, match="no points"):
+        subsampled_scale_search(rel_at, n, scales, mask=torch.zeros(n, dtype=torch.bool))

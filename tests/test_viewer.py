@@ -1,10 +1,12 @@
 """The viewer's query box and DINO PCA output, and ``ns-viewer`` serving a trained model headless.
 
-Fast tests: query parsing, the stable PCA, and the query elements on an untrained model with a fake
-text encoder. Slow tests share one tiny model (12 frames of 96x54, 30 steps of 256 rays, language
-from step 0; ~20 s): ``ns-viewer`` serves it on 127.0.0.1 and sends our query box to a websocket
-client, then is stopped with every process it started; and one query runs through the button's
-callback on the model loaded as ``ns-viewer`` loads it.
+Fast tests: query parsing, the stable PCA, the object region of a conditional part query, and the query
+elements and inference renders of an untrained model with a fake text encoder. Slow tests share one tiny
+model (12 frames of 96x54, 30 steps of 256 rays, language from step 0; ~20 s): ``ns-viewer`` serves it
+on 127.0.0.1 and sends our query box to a websocket client, answers *Run query* with "running…" within
+a second while a full-resolution frame is being rendered, and is stopped with every process it started;
+one query runs through the button's callback on the model loaded as ``ns-viewer`` loads it. On the
+session's trained Mugs model, the part relevancy of "blue mug; handle" is highest on the blue mug's handle.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import Dict, List, Optional, Tuple
 import pytest
 import torch
 
-from lerftogo_method.viewer_query import QueryError, StableDinoPca, describe_outputs, parse_query
+from lerftogo_method.viewer_query import QueryError, StableDinoPca, StatusLine, describe_outputs, object_region_in_view, parse_query
 
 torch.set_num_threads(1)
 
@@ -51,8 +53,24 @@ def test_parse_query_refuses_bad_queries(text, message):
 
 
 def test_describe_outputs():
-    assert describe_outputs(["blue mug", "handle"]) == "relevancy_0: blue mug | relevancy_1: handle"
+    assert describe_outputs(["blue mug", "handle"]) == "relevancy_0: blue mug | relevancy_1: handle on blue mug"
+    assert describe_outputs(["mug"]) == "relevancy_0: mug"
     assert "cleared" in describe_outputs([])
+
+
+def test_object_region_is_the_best_object_not_every_look_alike():
+    rel = torch.full((40, 60), 0.3)
+    rel[5:15, 5:15] = 0.9  # the queried object
+    rel[10:12, 15:18] = 0.8  # its handle, attached, a little less relevant at the object's scale
+    rel[25:35, 40:50] = 0.85  # another object that resembles the phrase, elsewhere in the view
+    valid = torch.ones(40, 60, dtype=torch.bool)
+    region = object_region_in_view(rel, valid)
+    expected = torch.zeros(40, 60, dtype=torch.bool)
+    expected[5:15, 5:15] = True
+    expected[10:12, 15:18] = True
+    assert torch.equal(region, expected)
+    assert not object_region_in_view(torch.full((4, 4), 0.45), torch.ones(4, 4, dtype=torch.bool)).any()  # nothing beats 0.5
+    assert not object_region_in_view(rel, torch.zeros(40, 60, dtype=torch.bool)).any()
 
 
 def test_dino_pca_is_fitted_once_and_maps_into_unit_range():
@@ -109,15 +127,57 @@ def test_query_box_exists_only_with_a_language_field():
     names = [e.name for _, e in _viewer_elements(model)]
     assert names == [QUERY_BOX_LABEL, "Run query", "Query status"]
     query = model.viewer_query
+    assert isinstance(query.status, StatusLine)  # markdown: long lines wrap instead of being cut off
     # The button submits the box's text through the same callback the test below drives.
     query.text.value = "blue mug; handle"
     query.button.cb_hook(query.button)
     assert model.positives == ["blue mug", "handle"] and model._positive_embeds.shape == (2, 16)
-    assert query.status.value == "relevancy_0: blue mug | relevancy_1: handle"
+    assert model._query.part_of_object  # the part is queried on the object
+    assert query.status.value == "relevancy_0: blue mug | relevancy_1: handle on blue mug"
     # A refused query leaves the current one and says why; an empty one clears it.
     assert query.submit("mug;; handle") == []
     assert model.positives == ["blue mug", "handle"] and query.status.value.startswith("error: ")
     assert query.submit("   ") == [] and model.positives == [] and model._positive_embeds is None
+
+
+def _camera(width: int = 24, height: int = 16):
+    from nerfstudio.cameras.cameras import Cameras
+
+    c2w = torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.5]])[None]
+    return Cameras(camera_to_worlds=c2w, fx=20.0, fy=20.0, cx=width / 2, cy=height / 2, width=width, height=height)
+
+
+def test_renders_compute_language_only_when_asked_and_only_where_asked():
+    from lerftogo_method.lerftogo_model import RenderRequest
+
+    model = _untrained_model(16)
+    model.eval()
+    camera = _camera()
+    bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
+    calls = []
+    encode = model.language_field.grid_features
+    model.language_field.grid_features = lambda x: (calls.append(x.shape), encode(x))[1]
+    with torch.no_grad():
+        # What ns-export calls (forward on rays in eval mode) and a plain camera render: geometry only.
+        assert set(model(bundle.flatten()[:50])) == {"rgb", "accumulation", "depth"}
+        assert set(model.get_outputs_for_camera(camera)) == {"rgb", "accumulation", "depth"}
+        assert calls == []
+        mask = torch.zeros(16, 24, dtype=torch.bool)
+        mask[4:8, 6:12] = True
+        out = model.render_camera(bundle, RenderRequest(dino=True, dino_pca=True, phrases=("blue mug", "handle"),
+                                                        per_scale=True, min_accumulation=0.0, ray_mask=mask))
+    assert set(out) == {"rgb", "accumulation", "depth", "dino", "dino_pca", "relevancy_0", "relevancy_1",
+                        "relevancy_scales_0", "relevancy_scales_1"}
+    assert [tuple(s) for s in calls] == [(int(mask.sum()), model.config.query_samples_per_ray, 3)]  # the masked rays only, once
+    assert out["dino"].shape == (16, 24, 128) and bool((out["dino"][~mask] == 0).all()) and bool((out["dino"][mask] != 0).any())
+    assert bool((out["relevancy_0"][~mask] == 0).all())
+    # The rendered relevancy is the per-scale one at the chosen scale.
+    chosen = model.config.query_scales_m.index(model.chosen_scales["blue mug"])
+    assert torch.allclose(out["relevancy_0"][..., 0], out["relevancy_scales_0"][..., chosen])
+    # The viewer's default render: the query's relevancy (no raw DINO, no per-scale stack).
+    model.set_positives(["blue mug", "handle"], part_of_object=True)
+    with torch.no_grad():
+        assert set(model.get_outputs_for_camera(camera)) == {"rgb", "accumulation", "depth", "relevancy_0", "relevancy_1"}
 
 
 # -- slow: a tiny trained model -------------------------------------------------------------------
@@ -278,9 +338,98 @@ def test_ns_viewer_serves_the_model_and_its_query_box(tiny_trained: Path, tmp_pa
     assert survivors == [], f"ns-viewer left processes behind: {survivors}"
 
 
+class _ViserClient:
+    """A bare viser websocket client (msgpack dicts, one per message or in batches), enough to read the GUI it
+    is sent, send a camera and press a button."""
+
+    def __init__(self, url: str, timeout_s: float = 30.0) -> None:
+        from websockets.sync.client import connect
+
+        self.ws = connect(url, open_timeout=timeout_s, max_size=None)
+        self.messages: List[dict] = []
+
+    def close(self) -> None:
+        self.ws.close()
+
+    def send(self, message: dict) -> None:
+        import msgspec
+
+        self.ws.send(msgspec.msgpack.encode(message))
+
+    def wait_for(self, predicate, timeout_s: float) -> Optional[dict]:
+        """The first message (seen before or arriving within ``timeout_s``) that satisfies ``predicate``."""
+        import msgspec
+
+        for m in self.messages:
+            if isinstance(m, dict) and predicate(m):
+                return m
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                raw = self.ws.recv(timeout=max(0.05, deadline - time.monotonic()))
+            except TimeoutError:
+                break
+            if not isinstance(raw, bytes):
+                continue
+            decoded = msgspec.msgpack.decode(raw)
+            batch = list(decoded) if isinstance(decoded, (list, tuple)) else [decoded]  # protocol 1 sends batches
+            self.messages.extend(batch)
+            for m in batch:
+                if isinstance(m, dict) and predicate(m):
+                    return m
+        return None
+
+
+@pytest.mark.slow
+def test_run_query_answers_within_a_second_while_a_frame_renders(tiny_trained: Path, tmp_path: Path):
+    """nerfstudio runs element callbacks under the lock its render thread holds for a whole frame; pressing
+    *Run query* during a full-resolution frame (minutes on a CPU) must still say "running" at once."""
+    port = _free_port()
+    log = tmp_path / "ns-viewer.log"
+    command = [str(Path(sys.executable).parent / "ns-viewer"), "--load-config", str(tiny_trained),
+               "--viewer.websocket-host", "127.0.0.1", "--viewer.websocket-port", str(port)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with log.open("wb") as out:
+        proc = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    client = None
+    try:
+        _wait_for_page(f"http://127.0.0.1:{port}/", proc, log)
+        client = _ViserClient(f"ws://127.0.0.1:{port}")
+        button = client.wait_for(lambda m: m.get("type") == "GuiAddButtonMessage" and m.get("label") == "Run query", 30)
+        text = client.wait_for(lambda m: m.get("type") == "GuiAddTextMessage" and m.get("label") == QUERY_BOX_LABEL, 30)
+        status = client.wait_for(lambda m: m.get("type") == "GuiUpdateMessage"  # viser sends markdown as an update
+                                 and "Query status" in str(m.get("updates", {}).get("markdown", "")), 30)
+        assert button and text and status, f"query elements not sent: {(bool(button), bool(text), bool(status))}"
+        client.send({"type": "ViewerCameraMessage", "wxyz": [0.0, 1.0, 0.0, 0.0], "position": [0.0, 0.0, 1.0], "fov": 1.0,
+                     "aspect": 16 / 9, "look_at": [0.0, 0.0, 0.0], "up_direction": [0.0, 1.0, 0.0]})
+        # The coarse frame arrives; the full-resolution one (Max res, hundreds of thousands of rays) starts.
+        frame = client.wait_for(lambda m: m.get("type") == "BackgroundImageMessage", 120)
+        assert frame is not None, "the viewer sent no frame"
+        time.sleep(1.0)
+        client.send({"type": "GuiUpdateMessage", "id": text["id"], "updates": {"value": "blue mug; handle"}})
+        pressed = time.monotonic()
+        client.send({"type": "GuiUpdateMessage", "id": button["id"], "updates": {"value": True}})
+
+        def status_update(m: dict) -> bool:
+            return m.get("type") == "GuiUpdateMessage" and m.get("id") == status["id"] and \
+                "running" in str(m.get("updates", {}).get("markdown", ""))
+
+        running = client.wait_for(status_update, 10)
+        latency = time.monotonic() - pressed
+        assert running is not None, "no 'running' status within 10 s of Run query"
+        assert latency < 1.0, f"'running' took {latency:.2f} s"
+    finally:
+        if client is not None:
+            client.close()
+        survivors = _stop(proc)
+    assert survivors == [], f"ns-viewer left processes behind: {survivors}"
+
+
 @pytest.mark.slow
 def test_query_callback_renders_relevancy_and_dino_pca(tiny_trained: Path):
     from nerfstudio.utils.eval_utils import eval_setup
+
+    from lerftogo_method.lerftogo_model import RenderRequest
 
     _, pipeline, _, _ = eval_setup(tiny_trained, test_mode="inference")  # as ns-viewer loads it
     model = pipeline.model
@@ -290,15 +439,65 @@ def test_query_callback_renders_relevancy_and_dino_pca(tiny_trained: Path):
     cameras = pipeline.datamanager.train_dataset.cameras
     h, w = int(cameras.height[0]), int(cameras.width[0])
     outputs = model.get_outputs_for_camera(cameras[0:1])
+    assert set(outputs) == {"rgb", "accumulation", "depth", "relevancy_0", "relevancy_1"}  # the viewer's short list
     for key in ("relevancy_0", "relevancy_1"):
         assert outputs[key].shape == (h, w, 1)
         assert 0.0 <= float(outputs[key].min()) <= float(outputs[key].max()) <= 1.0
-    assert set(model.chosen_scales) == {"blue mug", "handle"}
+    assert set(model.chosen_scales) <= {"blue mug", "handle"} and "blue mug" in model.chosen_scales
     assert set(model.chosen_scales.values()) <= set(model.config.query_scales_m)
-    pca = outputs["dino_pca"]
+
+    def render(index: int):
+        bundle = cameras[index: index + 1].generate_rays(camera_indices=0, keep_shape=True)
+        return model.render_camera(bundle, RenderRequest(dino=True, dino_pca=True))
+
+    first = render(0)
+    pca = first["dino_pca"]
     assert pca.shape == (h, w, 3) and float(pca.min()) >= 0.0 and float(pca.max()) <= 1.0
     # Stable across renders: the same DINO feature keeps its colour in another view.
     fitted = model.dino_pca._fit
-    other = model.get_outputs_for_camera(cameras[1:2])
+    other = render(1)
     assert model.dino_pca._fit is fitted
     assert torch.allclose(other["dino_pca"], model.dino_pca(other["dino"]))
+
+
+@pytest.mark.slow
+def test_part_relevancy_is_the_part_on_the_queried_object(trained_mugs):
+    """ "blue mug; handle" in the viewer: relevancy_1 is higher on the blue mug's handle than on any other
+    handle in view (the paper's conditional part query), where the handle phrase alone lights them all."""
+    import json
+
+    import numpy as np
+    from PIL import Image
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from lerftogo_method.lerftogo_model import RenderRequest
+
+    config_path, capture = trained_mugs
+    _, pipeline, _, _ = eval_setup(config_path, test_mode="inference")
+    model, dm = pipeline.model, pipeline.datamanager
+    model.eval()
+    manifest = json.loads((capture / "ground_truth" / "manifest.json").read_text())
+    handle_of = {p["part_id"]: p["object_id"] for p in manifest["parts"] if "handle" in p["name"]}
+    mugs_with_handles = sorted(set(handle_of.values()))
+    assert "blue_mug" in mugs_with_handles and len(mugs_with_handles) > 1
+
+    def handle_pixels(index: int) -> Dict[str, np.ndarray]:
+        stem = Path(dm.train_dataparser_outputs.image_filenames[index]).stem
+        part = np.asarray(Image.open(capture / "ground_truth" / "part" / f"{stem}.png")).astype(np.int64)
+        return {o: np.isin(part, [p for p, oo in handle_of.items() if oo == o]) for o in mugs_with_handles}
+
+    # The training view showing the most of the blue mug's handle together with another mug's handle.
+    views = {i: handle_pixels(i) for i in range(len(dm.train_dataset))}
+    index = max(views, key=lambda i: min(views[i]["blue_mug"].sum(), max(v.sum() for o, v in views[i].items() if o != "blue_mug")))
+    pixels = views[index]
+    assert pixels["blue_mug"].sum() >= 5 and max(v.sum() for o, v in pixels.items() if o != "blue_mug") >= 5
+    assert model.viewer_query.submit("blue mug; handle") == ["blue mug", "handle"]
+    camera = dm.train_dataset.cameras[index: index + 1]
+    part = model.get_outputs_for_camera(camera)["relevancy_1"][..., 0].numpy()
+    plain = model.render_camera(camera.generate_rays(camera_indices=0, keep_shape=True),
+                                RenderRequest(phrases=("handle",)))["relevancy_0"][..., 0].numpy()
+    on_blue = float(part[pixels["blue_mug"]].max())
+    others = {o: float(part[m].max()) for o, m in pixels.items() if o != "blue_mug" and m.sum() >= 5}
+    assert all(on_blue > v for v in others.values()), (on_blue, others)
+    # Without the object the phrase finds the other handles as well: the conditioning is what separates them.
+    assert max(float(plain[m].max()) for o, m in pixels.items() if o != "blue_mug" and m.sum() >= 5) > 0.5
