@@ -11,6 +11,12 @@ alike; the table gives the median seconds per step and the ratio. Then the langu
 and with ``set_positives([--query])``, which adds the CLIP head at every scale of
 ``query_scales_m`` and the scale search (best scale per phrase over the view). Feature extraction is
 part of setup and is not timed.
+
+``--load-config outputs/.../config.yml`` skips the capture and training and measures the renders on that
+trained model instead. Either way a breakdown of the render follows, each kind ``--render-repeats``
+times (median): geometry only (what ``ns-export`` and the scene cloud need), geometry + DINO, the
+query with the 30-scale search on a ray subsample (the default), the same search on every ray (how it
+was done before), and the viewer's ``object; part`` query with the part conditioned on the object.
 """
 
 from __future__ import annotations
@@ -61,6 +67,67 @@ def _camera_at(cameras, index: int, width: int, height: int):
                    distortion_params=cam.distortion_params)
 
 
+def render_breakdown(model, camera, query: str, part: str, repeats: int, device: str) -> Dict[str, float]:
+    """Median seconds of each kind of render of one camera (see the module docstring)."""
+    from lerftogo_method.lerftogo_model import RenderRequest
+
+    bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
+
+    def median(fn) -> float:
+        return statistics.median(_timed(fn, device) for _ in range(repeats))
+
+    out: Dict[str, float] = {}
+    model.set_positives([])
+    out["geometry_s"] = median(lambda: model.render_camera(bundle))
+    out["geometry_dino_s"] = median(lambda: model.render_camera(bundle, RenderRequest(dino=True)))
+    model._encode([query, part])
+    out["query_s"] = median(lambda: model.render_camera(bundle, RenderRequest(phrases=(query,))))
+    search_rays = model.config.scale_search_rays
+    model.config.scale_search_rays = int(bundle.origins.shape[0] * bundle.origins.shape[1])  # every ray
+    try:
+        out["query_exhaustive_search_s"] = median(lambda: model.render_camera(bundle, RenderRequest(phrases=(query,))))
+    finally:
+        model.config.scale_search_rays = search_rays
+    out["object_part_s"] = median(lambda: model.render_camera(bundle, RenderRequest(phrases=(query, part), part_of_object=True)))
+    return out
+
+
+def _breakdown_rows(table, breakdown: Dict[str, float], size: str, query: str, part: str, scales: int) -> None:
+    table.add_row(f"render {size} s, geometry only", f"{breakdown['geometry_s']:.2f}")
+    table.add_row(f"render {size} s, geometry + DINO", f"{breakdown['geometry_dino_s']:.2f}")
+    table.add_row(f"render {size} s, {query!r}, {scales} scales searched on a ray subsample", f"{breakdown['query_s']:.2f}")
+    table.add_row(f"render {size} s, {query!r}, {scales} scales on every ray (before)", f"{breakdown['query_exhaustive_search_s']:.2f}")
+    table.add_row(f"render {size} s, '{query}; {part}' (part on the object)", f"{breakdown['object_part_s']:.2f}")
+
+
+def _loaded_model_main(args) -> None:
+    """``--load-config``: the render measurements on a trained model."""
+    from nerfstudio.utils.eval_utils import eval_setup
+    from nerfstudio.utils.rich_utils import CONSOLE
+    from rich.table import Table
+
+    import lerftogo_method.lerftogo_config  # noqa: F401  (registers our classes for torch.load)
+
+    _, pipeline, _, _ = eval_setup(args.load_config, test_mode="inference")
+    model = pipeline.model
+    model.eval()
+    camera = _camera_at(pipeline.datamanager.train_dataset.cameras, 0, args.render_width, args.render_height).to(model.device)
+    size = f"{args.render_width}x{args.render_height}"
+    CONSOLE.print(f"rendering {size} on {args.load_config}")
+    breakdown = render_breakdown(model, camera, args.query, args.part, args.render_repeats, args.device)
+    scales = len(model.config.query_scales_m)
+    table = Table(title=f"render cost ({args.device}, {torch.get_num_threads()} threads, {args.load_config})")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    _breakdown_rows(table, breakdown, size, args.query, args.part, scales)
+    CONSOLE.print(table)
+    if args.output is not None:
+        _write_json(args.output, {"device": args.device, "threads": torch.get_num_threads(), "model": str(args.load_config),
+                                  "render": {"width": args.render_width, "height": args.render_height, "query": args.query,
+                                             "part": args.part, "num_scales": scales, **breakdown}})
+        CONSOLE.print(f"wrote {args.output}")
+
+
 def _write_json(path: Path, results: Dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
@@ -79,6 +146,9 @@ def main() -> None:
     parser.add_argument("--render-height", type=int, default=144)
     parser.add_argument("--render-repeats", type=int, default=1, help="renders of each kind (median reported)")
     parser.add_argument("--query", default="blue mug")
+    parser.add_argument("--part", default="handle", help="part phrase of the object;part render")
+    parser.add_argument("--load-config", type=Path, default=None,
+                        help="a trained model's config.yml: measure the renders on it (no capture, no training)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--seed", type=int, default=0)
@@ -88,6 +158,9 @@ def main() -> None:
         parser.error("sizes and counts must be positive (--warmup may be 0)")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
+    if args.load_config is not None:
+        _loaded_model_main(args)
+        return
 
     from lerftogo_method.training import TrainingRequest  # before nerfstudio.utils.writer (see training.py)
     from nerfstudio.utils import writer
@@ -139,6 +212,7 @@ def main() -> None:
             queried = [_timed(render_query, args.device) for _ in range(args.render_repeats)]
             assert outputs["relevancy_0"].shape == (args.render_height, args.render_width, 1)
             chosen = model.chosen_scales[args.query]
+            breakdown = render_breakdown(model, camera, args.query, args.part, args.render_repeats, args.device)
         finally:
             writer.EVENT_WRITERS.clear()
             writer.EVENT_STORAGE.clear()
@@ -156,7 +230,8 @@ def main() -> None:
         "render": {"width": args.render_width, "height": args.render_height, "query": args.query,
                    "num_scales": len(scales), "scale_range_m": [min(scales), max(scales)], "chosen_scale_m": chosen,
                    "query_samples_per_ray": model.config.query_samples_per_ray,
-                   "text_encode_s": encode_s, "without_query_s": render_plain, "with_query_s": render_query_s},
+                   "text_encode_s": encode_s, "without_query_s": render_plain, "with_query_s": render_query_s,
+                   "breakdown": breakdown},
     }
 
     table = Table(title=f"language field cost ({args.device}, {torch.get_num_threads()} threads, {args.rays} rays/step)")
@@ -169,6 +244,7 @@ def main() -> None:
     table.add_row(f"render {args.render_width}x{args.render_height} s, {args.query!r} ({len(scales)} scales)", f"{render_query_s:.2f}")
     table.add_row("text encoding s (query + negatives)", f"{encode_s:.3f}")
     table.add_row("chosen scale", f"{chosen * 100:.0f} cm")
+    _breakdown_rows(table, breakdown, f"{args.render_width}x{args.render_height}", args.query, args.part, len(scales))
     CONSOLE.print(table)
     if args.output is not None:
         _write_json(args.output, results)

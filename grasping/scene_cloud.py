@@ -8,8 +8,10 @@ Which pixels are trusted, in order (each a generic rule, no scene-specific value
 
 1. **hit something** (the scene's ``valid``: for a NeRF, accumulated opacity > 0.5) with a **single
    depth**: the ray's weight is concentrated (the 25-75 % quantiles of its weight distribution within
-   ``max_depth_spread``; the depth itself is the median of that distribution). A ray passing through a
-   faint floater before the surface spreads its weight and has no single depth.
+   ``max_depth_spread``; the depth itself is the median of that distribution). A ray through the haze a
+   briefly trained NeRF leaves over flat objects and around object bases spreads its weight over
+   centimetres and has no single depth (measured on the cpu-fast Tools model: a quarter of its pixels
+   land more than 1 cm from every surface, almost all of them rays with a spread above 2 cm).
 2. **not grazing**: the normal from the depth image's gradients (see below) makes less than
    ``max_view_angle_deg`` with the view ray. Pixels across a depth discontinuity (silhouettes: the
    "flying pixels" between an object and what lies behind it) have such a normal, as have surfaces seen
@@ -76,8 +78,9 @@ class SceneCloudConfig:
     total_pixels: int = 1_000_000
     """...and to at most this many pixels over all views together (rays are what a NeRF render costs: about
     8 minutes for 1M rays of the 600-step CPU model on 2 cores; lower ``max_views`` on a CPU)."""
-    max_depth_spread: float = 0.01
-    """Metres: a ray whose 25-75 % weight quantiles lie farther apart has no single depth (NeRF scenes)."""
+    max_depth_spread: float = 0.02
+    """Metres: a ray whose 25-75 % weight quantiles lie farther apart has no single depth (NeRF scenes): twice
+    ``consistency_tolerance``, so a kept median depth is within the tolerance of the middle half of its weight."""
     max_view_angle_deg: float = 80.0
     """Pixels whose depth-gradient normal is farther than this from facing the camera are dropped."""
     consistency_tolerance: float = 0.01
