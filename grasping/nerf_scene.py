@@ -25,6 +25,7 @@ from jaxtyping import Bool, Float
 
 from grasping.scene import PointRelevancy, SceneView, VirtualCamera
 from grasping.scene_cloud import CACHE_FILE as CLOUD_CACHE_FILE
+from grasping.scene_cloud import write_npz_atomic
 
 __all__ = ["NerfScene", "NerfSceneConfig"]
 
@@ -158,6 +159,41 @@ class NerfScene:
         spread = out["depth_spread"].reshape(h, w).detach().cpu().numpy().astype(np.float64) / self._s
         return SceneView(camera=camera, rgb=rgb, depth=depth, points=points, valid=valid, dino=dino, relevancy=rel,
                          scales=tuple(self.model.config.query_scales_m), depth_spread=spread)
+
+    def render_cached(self, camera: VirtualCamera, with_dino: bool = True) -> SceneView:
+        """:meth:`render`, kept beside the model for views that do not depend on the query (the top-down view
+        object extraction starts from): rendered once per checkpoint, camera and settings, then read back
+        (``<run>/render_cache/``). Without a checkpoint, or where the folder is not writable, it just renders."""
+        import hashlib
+
+        if self.cloud_source_path is None or not self.cloud_source_path.exists():
+            return self.render(camera, with_dino=with_dino)
+        st = self.cloud_source_path.stat()
+        key = json.dumps({"checkpoint": str(self.cloud_source_path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                          "c2w": np.asarray(camera.c2w).round(9).tolist(), "size_px": [camera.width, camera.height],
+                          "intrinsics": [camera.fx, camera.fy, camera.cx, camera.cy], "dino": with_dino,
+                          "accumulation_threshold": self.config.accumulation_threshold,
+                          "samples_per_ray": self.model.config.query_samples_per_ray}, sort_keys=True)
+        path = self.config_path.parent / "render_cache" / f"{hashlib.sha256(key.encode()).hexdigest()[:24]}.npz"
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    return SceneView(camera=camera, rgb=z["rgb"], depth=z["depth"], points=z["points"], valid=z["valid"],
+                                     dino=z["dino"] if with_dino else None, scales=tuple(self.model.config.query_scales_m),
+                                     depth_spread=z["depth_spread"])
+        except (OSError, KeyError, ValueError):
+            pass
+        view = self.render(camera, with_dino=with_dino)
+        arrays = dict(rgb=view.rgb, depth=view.depth, points=view.points, valid=view.valid, depth_spread=view.depth_spread,
+                      key=np.array(key))
+        if view.dino is not None:
+            arrays["dino"] = view.dino
+        try:
+            path.parent.mkdir(exist_ok=True)
+            write_npz_atomic(path, **arrays)
+        except OSError:
+            pass
+        return view
 
     # -- features at points -------------------------------------------------------------------
     def _points_tensor(self, points: np.ndarray) -> torch.Tensor:

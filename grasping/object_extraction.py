@@ -176,13 +176,20 @@ def object_centric_cloud(scene: GraspScene, seed: np.ndarray, config: ObjectExtr
     return points, colors.astype(np.float32), dino.astype(np.float32)
 
 
+def _render_top_down(scene: GraspScene, camera: VirtualCamera) -> SceneView:
+    """The top-down view does not depend on the query: a scene that keeps such views beside its model (a
+    trained NeRF: :meth:`grasping.nerf_scene.NerfScene.render_cached`) renders it once for all queries."""
+    render = getattr(scene, "render_cached", None)
+    return render(camera, with_dino=True) if render is not None else scene.render(camera, with_dino=True)
+
+
 def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtractionConfig] = None) -> List[ExtractedObject]:
     """The instance(s) of ``phrase`` in ``scene``, best first (one unless ``config.all_instances``)."""
     cfg = config or ObjectExtractionConfig()
     if not phrase or not phrase.strip():
         raise ValueError("the object phrase is empty")
     t0 = time.perf_counter()
-    view = scene.render(top_down_camera(scene, cfg), with_dino=True)
+    view = _render_top_down(scene, top_down_camera(scene, cfg))
     if view.dino is None:
         raise ValueError(f"scene {scene.name!r} renders no DINO features; object extraction needs them")
     t_render = time.perf_counter() - t0

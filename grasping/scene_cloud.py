@@ -287,17 +287,22 @@ def _read(cache: Path, stamp: str) -> Optional[SceneCloud]:
         return None
 
 
-def _write(cache: Path, cloud: SceneCloud, stamp: str) -> None:
+def write_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
+    """``np.savez`` to a temporary name beside ``path``, then renamed: a reader never sees half a file."""
     buf = io.BytesIO()
-    np.savez(buf, points=cloud.points, colors=cloud.colors, normals=cloud.normals, stamp=np.array(stamp))
-    fd, tmp = tempfile.mkstemp(prefix=f".{cache.name}.", dir=cache.parent)
+    np.savez(buf, **arrays)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(buf.getvalue())
-        os.replace(tmp, cache)
+        os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _write(cache: Path, cloud: SceneCloud, stamp: str) -> None:
+    write_npz_atomic(cache, points=cloud.points, colors=cloud.colors, normals=cloud.normals, stamp=np.array(stamp))
 
 
 def cached_scene_cloud(scene: GraspScene, config: Optional[SceneCloudConfig] = None, cache: Optional[Path] = None,

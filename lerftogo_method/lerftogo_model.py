@@ -108,6 +108,31 @@ def weight_quantile_spread(weights: Float[Tensor, "*rays S 1"], ray_samples, low
     return depths[..., 1:2] - depths[..., 0:1]
 
 
+class PerRayDirectionEncoding(nn.Module):
+    """A direction encoding evaluated once per ray instead of once per sample (inference only).
+
+    Nerfacto encodes the view direction of every sample although all samples of a ray share it; spherical
+    harmonics of 32 samples x the rays of a view were a tenth of a CPU render. While ``samples_per_ray`` is
+    set (the model sets it around its field call in eval mode) the input, (rays * samples, 3) in ray-major
+    order, is encoded from its first sample per ray and broadcast: the same values, fewer evaluations.
+    """
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner = inner
+        self.samples_per_ray = 0
+
+    def get_out_dim(self) -> int:
+        return self.inner.get_out_dim()
+
+    def forward(self, directions: Float[Tensor, "N 3"]) -> Tensor:
+        s = self.samples_per_ray
+        if s > 1 and directions.shape[0] % s == 0:
+            encoded = self.inner(directions.view(-1, s, directions.shape[-1])[:, 0])
+            return encoded[:, None].expand(-1, s, -1).reshape(directions.shape[0], -1)
+        return self.inner(directions)
+
+
 def replace_hash_encodings(module: nn.Module) -> int:
     """Swap every nerfstudio ``HashEncoding`` below ``module`` for ours with the same grid; returns how many.
 
@@ -176,6 +201,7 @@ class LerfTogoModel(NerfactoModel):
         with lpips_without_download():
             super().populate_modules()
         replace_hash_encodings(self)
+        self.field.direction_encoding = PerRayDirectionEncoding(self.field.direction_encoding)  # no parameters: same checkpoint
         metadata = self.kwargs.get("metadata") or {}
         self.scene_units_per_metre = float(metadata.get(SCENE_UNITS_PER_METRE, 1.0))
         self.step = 0
@@ -469,7 +495,12 @@ class LerfTogoModel(NerfactoModel):
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
         ray_samples, weights_list, ray_samples_list = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
-        field_outputs = self.field.forward(ray_samples, compute_normals=self.config.predict_normals)
+        per_ray = self.field.direction_encoding
+        per_ray.samples_per_ray = 0 if self.training else int(ray_samples.shape[-1])  # inference: one encoding per ray
+        try:
+            field_outputs = self.field.forward(ray_samples, compute_normals=self.config.predict_normals)
+        finally:
+            per_ray.samples_per_ray = 0
         if self.config.use_metric_gradient_scaling:
             d0 = self.config.gradient_scaling_distance * self.scene_units_per_metre
             field_outputs = scale_gradients_by_distance(field_outputs, ray_samples, d0)

@@ -180,6 +180,25 @@ def test_renders_compute_language_only_when_asked_and_only_where_asked():
         assert set(model.get_outputs_for_camera(camera)) == {"rgb", "accumulation", "depth", "relevancy_0", "relevancy_1"}
 
 
+def test_per_ray_direction_encoding_changes_no_value():
+    """Inference encodes each ray's view direction once; the render is the one of a per-sample encoding."""
+    model = _untrained_model(None)
+    model.eval()
+    bundle = _camera().generate_rays(camera_indices=0, keep_shape=True)
+    with torch.no_grad():
+        fast = model.render_camera(bundle)
+        inner = model.field.direction_encoding.inner
+        calls = []
+        hook = inner.register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
+        model.render_camera(bundle)
+        hook.remove()
+        assert calls == [16 * 24]  # one direction per ray, not per sample
+        model.field.direction_encoding = inner  # the plain per-sample encoding
+        slow = model.render_camera(bundle)
+    for key in ("rgb", "depth", "accumulation"):
+        assert torch.allclose(fast[key], slow[key], atol=1e-6), key
+
+
 # -- slow: a tiny trained model -------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def tiny_trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
