@@ -413,16 +413,23 @@ class LerfTogoModel(NerfactoModel):
             if request.ray_mask is not None:
                 hit &= request.ray_mask.reshape(-1).to(hit.device)
             rays = torch.nonzero(hit).reshape(-1)
+            surface = origin = None
+            if request.part_of_object:
+                origins = camera_ray_bundle.origins.reshape(-1, 3).to(flat["depth"].device)
+                surface = (origins + camera_ray_bundle.directions.reshape(-1, 3).to(origins.device) * flat["depth"]).view(h, w, 3)
+                origin = origins[0]
             for key, value in self._render_language(positions[rays.to(positions.device)], weights[rays.to(weights.device)],
-                                                    rays, (h, w), request).items():
+                                                    rays, (h, w), request, surface=surface, origin=origin).items():
                 outputs[key] = value.to(input_device)
         self.last_render = {"height": float(h), "width": float(w), "seconds": time.perf_counter() - t0,
                             "geometry_seconds": t_geometry}
         return outputs
 
     def _render_language(self, positions: Float[Tensor, "R k 3"], weights: Float[Tensor, "R k 1"], rays: Tensor,
-                         size: Tuple[int, int], request: RenderRequest) -> Dict[str, Tensor]:
-        """Language outputs of the rays ``rays`` (flat indices into the (H, W) view), as (H, W, C) images."""
+                         size: Tuple[int, int], request: RenderRequest, surface: Optional[Tensor] = None,
+                         origin: Optional[Tensor] = None) -> Dict[str, Tensor]:
+        """Language outputs of the rays ``rays`` (flat indices into the (H, W) view), as (H, W, C) images.
+        ``surface`` (H, W, 3) and the camera ``origin`` keep a conditioning object region on one surface."""
         lf = self.language_field
         assert lf is not None
         h, w = size
@@ -469,8 +476,8 @@ class LerfTogoModel(NerfactoModel):
             if request.per_scale:
                 out[f"relevancy_scales_{i}"] = image(torch.stack([rel_fn(float(s), None) for s in scales], dim=-1))
             if request.part_of_object and i == 0:
-                region = object_region_in_view(out["relevancy_0"][..., 0], image(torch.ones(len(rays), 1, dtype=torch.bool,
-                                                                                         device=self.device))[..., 0])
+                hit = image(torch.ones(len(rays), 1, dtype=torch.bool, device=self.device))[..., 0]
+                region = object_region_in_view(out["relevancy_0"][..., 0], hit, points=surface, origin=origin)
                 object_region = region.reshape(-1)[rays.to(region.device)]
         return out
 

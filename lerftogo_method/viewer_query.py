@@ -80,27 +80,60 @@ def describe_outputs(phrases: List[str]) -> str:
     return " | ".join(f"relevancy_{i}: {p}" for i, p in enumerate(names))
 
 
-def object_region_in_view(object_relevancy: Float[Tensor, "H W"], valid: Bool[Tensor, "H W"]) -> Bool[Tensor, "H W"]:
+MAX_SURFACE_ANGLE_DEG = 80.0
+"""Neighbouring pixels lie on one surface unless the step between their points is steeper than this from
+facing the camera (a depth discontinuity: one object in front of another)."""
+
+
+def object_region_in_view(object_relevancy: Float[Tensor, "H W"], valid: Bool[Tensor, "H W"],
+                          points: Optional[Float[Tensor, "H W 3"]] = None,
+                          origin: Optional[Float[Tensor, "3"]] = None) -> Bool[Tensor, "H W"]:
     """The pixels of the queried object in one rendered view, for a part query conditioned on it.
 
     The object's best pixel, grown over the 8-connected pixels whose relevancy is at least halfway from
-    0.5 (no closer to the phrase than the canonical negatives) to that best value: one object, not every
-    object that resembles the phrase elsewhere in the view. Empty when nothing beats 0.5.
+    0.5 (no closer to the phrase than the canonical negatives) to that best value and, given the pixels'
+    surface ``points`` and the camera ``origin``, without crossing a depth discontinuity (a step between
+    neighbours steeper than :data:`MAX_SURFACE_ANGLE_DEG`): one object, not every object that resembles the
+    phrase, even where two of them overlap in the image. Empty when nothing beats 0.5.
     """
-    from scipy import ndimage
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
 
     rel = object_relevancy.detach().float().cpu().numpy()
     ok = valid.detach().cpu().numpy().astype(bool)
-    region = np.zeros(rel.shape, dtype=bool)
+    h, w = rel.shape
+    empty = torch.zeros(h, w, dtype=torch.bool, device=object_relevancy.device)
     if not ok.any():
-        return torch.from_numpy(region).to(object_relevancy.device)
+        return empty
     best_value = float(rel[ok].max())
     if best_value <= 0.5:
-        return torch.from_numpy(region).to(object_relevancy.device)
+        return empty
     candidates = ok & (rel >= 0.5 + 0.5 * (best_value - 0.5))
-    labels, _ = ndimage.label(candidates, structure=np.ones((3, 3), dtype=bool))
-    best = np.unravel_index(int(np.argmax(np.where(ok, rel, -np.inf))), rel.shape)
-    region = labels == labels[best]
+    best = int(np.argmax(np.where(ok, rel, -np.inf)))
+    pts = None if points is None else points.detach().double().cpu().numpy().reshape(h, w, 3)
+    if pts is not None:
+        o = np.zeros(3) if origin is None else origin.detach().double().cpu().numpy().reshape(3)
+        dist = np.linalg.norm(pts - o, axis=-1)
+        unit = (pts - o) / np.maximum(dist, 1e-12)[..., None]
+    index = np.arange(h * w).reshape(h, w)
+    rows, cols = [], []
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        ys = slice(0, h - dy)
+        xa, xb = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
+        a, b = index[ys, xa], index[dy:, xb]
+        edge = candidates[ys, xa] & candidates[dy:, xb]
+        if pts is not None:
+            # the angle between the two rays, and the step between the points: a surface facing the camera
+            # within MAX_SURFACE_ANGLE_DEG steps at most dist * angle / cos(MAX_SURFACE_ANGLE_DEG)
+            cos_rays = np.clip(np.einsum("hwc,hwc->hw", unit[ys, xa], unit[dy:, xb]), -1.0, 1.0)
+            limit = np.minimum(dist[ys, xa], dist[dy:, xb]) * np.arccos(cos_rays) / np.cos(np.radians(MAX_SURFACE_ANGLE_DEG))
+            edge &= np.linalg.norm(pts[ys, xa] - pts[dy:, xb], axis=-1) <= limit
+        rows.append(a[edge])
+        cols.append(b[edge])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
+    _, labels = connected_components(graph, directed=False)
+    region = (labels == labels[best]).reshape(h, w) & candidates
     return torch.from_numpy(region).to(object_relevancy.device)
 
 

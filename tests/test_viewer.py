@@ -71,6 +71,19 @@ def test_object_region_is_the_best_object_not_every_look_alike():
     assert torch.equal(region, expected)
     assert not object_region_in_view(torch.full((4, 4), 0.45), torch.ones(4, 4, dtype=torch.bool)).any()  # nothing beats 0.5
     assert not object_region_in_view(rel, torch.zeros(40, 60, dtype=torch.bool)).any()
+    # A look-alike right behind the object, touching it in the image: apart only in depth.
+    rel2 = torch.full((40, 60), 0.3)
+    rel2[5:15, 5:15] = 0.9
+    rel2[5:15, 15:25] = 0.85
+    v, u = torch.meshgrid(torch.arange(40.0), torch.arange(60.0), indexing="ij")
+    depth = torch.full((40, 60), 0.6)
+    depth[5:15, 5:15] = 0.4
+    depth[5:15, 15:25] = 0.5
+    rays = torch.stack([(u - 30) / 50, (v - 20) / 50, torch.ones_like(u)], dim=-1)
+    points = rays / rays.norm(dim=-1, keepdim=True) * depth[..., None]
+    alone = object_region_in_view(rel2, valid, points=points, origin=torch.zeros(3))
+    assert bool(alone[5:15, 5:15].all()) and not alone[:, 15:].any()
+    assert bool(object_region_in_view(rel2, valid)[5:15, 15:25].all())  # without depth they merge
 
 
 def test_dino_pca_is_fitted_once_and_maps_into_unit_range():
