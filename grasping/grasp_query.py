@@ -31,7 +31,7 @@ from grasping.part_query import PartRelevancy, conditional_part_query
 from grasping.proposals import proposer_config
 from grasping.ranking import RankedGrasps, RankingConfig, rank_grasps
 from grasping.scene import GraspScene
-from grasping.scene_cloud import SceneCloud, SceneCloudConfig, scene_point_cloud
+from grasping.scene_cloud import SceneCloud, SceneCloudConfig, cached_scene_cloud
 
 __all__ = ["GraspQueryConfig", "GraspQueryResult", "NoGraspError", "run_grasp_query"]
 
@@ -120,7 +120,8 @@ def run_grasp_query(
     progress: Optional[Callable[[str], None]] = None,
     part_relevancy_override: Optional[Callable[[Float[np.ndarray, "M 3"]], Float[np.ndarray, "M"]]] = None,
 ) -> GraspQueryResult:
-    """Ranked grasps (best first) for the part of the object. ``cloud`` reuses a scene cloud across queries;
+    """Ranked grasps (best first) for the part of the object. ``cloud`` reuses a scene cloud across queries
+    (without it, the scene's cached cloud is loaded or built: :func:`grasping.scene_cloud.cached_scene_cloud`);
     ``progress(stage)`` is called as each stage starts. ``part_relevancy_override(points)`` replaces the part
     relevancy on the object's points (the benchmark's ground-truth-part variant measures geometry alone)."""
     cfg = config or GraspQueryConfig()
@@ -136,7 +137,7 @@ def run_grasp_query(
         return out
 
     if cloud is None:
-        cloud = timed("scene_cloud", lambda: scene_point_cloud(scene, cfg.cloud))
+        cloud = timed("scene_cloud", lambda: cached_scene_cloud(scene, cfg.cloud)[0])
     proposer_cfg = proposer_config(cfg.planner, **cfg.planner_options)
     lo, hi = scene.workspace()
     if hasattr(proposer_cfg, "hemisphere"):  # view-based planners look at the workspace centre

@@ -7,6 +7,11 @@ the world <-> nerfstudio transform is the dataparser's (``p_ns = scale * (R p + 
 grasping stage sees stays in world metres. Depth comes from the rendered median depth along each ray,
 turned into world points with the camera's own ray origins and directions, so any camera model the
 dataparser produced works.
+
+Renders ask the model for exactly what the caller needs (:class:`lerftogo_method.lerftogo_model.RenderRequest`):
+geometry only for the scene cloud, DINO only on the pixels that hit something (``accumulation_threshold``)
+for the top-down and orbit views; relevancy at 3D points searches every scale on a subsample of the
+considered points and evaluates the chosen one on all (:meth:`LerfTogoModel.point_relevancy`).
 """
 
 from __future__ import annotations
@@ -20,7 +25,9 @@ import numpy as np
 import torch
 from jaxtyping import Bool, Float
 
-from grasping.scene import PointRelevancy, SceneView, VirtualCamera, relevancy_scale_search
+from grasping.scene import PointRelevancy, SceneView, VirtualCamera
+from grasping.scene_cloud import CACHE_FILE as CLOUD_CACHE_FILE
+from grasping.scene_cloud import write_npz_atomic
 
 __all__ = ["NerfScene", "NerfSceneConfig"]
 
@@ -72,6 +79,9 @@ class NerfScene:
         self.query_scales = tuple(config.query_scales or self.model.config.query_scales_m)
         oracle = str(getattr(dm, "clip_extractor", "")).startswith("oracle")
         self.relevancy_floor = config.relevancy_floor if config.relevancy_floor is not None else (0.8 if oracle else 0.5)
+        self.cloud_source_path: Optional[Path] = Path(self.checkpoint) if self.checkpoint else None
+        """The checkpoint: the scene cloud cached beside it is rebuilt when it changes."""
+        self.cloud_cache_path: Path = self.config_path.parent / CLOUD_CACHE_FILE
 
     # -- frames -------------------------------------------------------------------------------
     def world_to_nerf(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, "N 3"]:
@@ -125,13 +135,13 @@ class NerfScene:
     # -- rendering ----------------------------------------------------------------------------
     @torch.no_grad()
     def render(self, camera: VirtualCamera, phrases: Sequence[str] = (), with_dino: bool = True) -> SceneView:
+        from lerftogo_method.lerftogo_model import RenderRequest
+
         cams = self._nerf_camera(camera)
         bundle = cams.generate_rays(camera_indices=0, keep_shape=True)
-        self.model.set_positives(list(phrases))
-        try:
-            out = self.model.get_outputs_for_camera_ray_bundle(bundle)
-        finally:
-            self.model.set_positives([])
+        request = RenderRequest(depth_spread=True, dino=with_dino, phrases=tuple(phrases), per_scale=bool(phrases),
+                                  min_accumulation=self.config.accumulation_threshold)
+        out = self.model.render_camera(bundle, request)
         h, w = camera.height, camera.width
         depth_ns = out["depth"].reshape(h, w).detach().cpu().numpy().astype(np.float64)
         origins = bundle.origins.reshape(h, w, 3).detach().cpu().numpy().astype(np.float64)
@@ -145,8 +155,44 @@ class NerfScene:
         rel: Dict[str, np.ndarray] = {}
         for i, phrase in enumerate(phrases):
             rel[phrase] = out[f"relevancy_scales_{i}"].reshape(h, w, -1).detach().cpu().numpy().astype(np.float32)
+        spread = out["depth_spread"].reshape(h, w).detach().cpu().numpy().astype(np.float64) / self._s
         return SceneView(camera=camera, rgb=rgb, depth=depth, points=points, valid=valid, dino=dino, relevancy=rel,
-                         scales=tuple(self.model.config.query_scales_m))
+                         scales=tuple(self.model.config.query_scales_m), depth_spread=spread)
+
+    def render_cached(self, camera: VirtualCamera, with_dino: bool = True) -> SceneView:
+        """:meth:`render`, kept beside the model for views that do not depend on the query (the top-down view
+        object extraction starts from): rendered once per checkpoint, camera and settings, then read back
+        (``<run>/render_cache/``). Without a checkpoint, or where the folder is not writable, it just renders."""
+        import hashlib
+
+        if self.cloud_source_path is None or not self.cloud_source_path.exists():
+            return self.render(camera, with_dino=with_dino)
+        st = self.cloud_source_path.stat()
+        key = json.dumps({"checkpoint": str(self.cloud_source_path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                          "c2w": np.asarray(camera.c2w).round(9).tolist(), "size_px": [camera.width, camera.height],
+                          "intrinsics": [camera.fx, camera.fy, camera.cx, camera.cy], "dino": with_dino,
+                          "accumulation_threshold": self.config.accumulation_threshold,
+                          "samples_per_ray": self.model.config.query_samples_per_ray}, sort_keys=True)
+        path = self.config_path.parent / "render_cache" / f"{hashlib.sha256(key.encode()).hexdigest()[:24]}.npz"
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    return SceneView(camera=camera, rgb=z["rgb"], depth=z["depth"], points=z["points"], valid=z["valid"],
+                                     dino=z["dino"] if with_dino else None, scales=tuple(self.model.config.query_scales_m),
+                                     depth_spread=z["depth_spread"])
+        except (OSError, KeyError, ValueError):
+            pass
+        view = self.render(camera, with_dino=with_dino)
+        arrays = dict(rgb=view.rgb, depth=view.depth, points=view.points, valid=view.valid, depth_spread=view.depth_spread,
+                      key=np.array(key))
+        if view.dino is not None:
+            arrays["dino"] = view.dino
+        try:
+            path.parent.mkdir(exist_ok=True)
+            write_npz_atomic(path, **arrays)
+        except OSError:
+            pass
+        return view
 
     # -- features at points -------------------------------------------------------------------
     def _points_tensor(self, points: np.ndarray) -> torch.Tensor:
@@ -154,18 +200,19 @@ class NerfScene:
 
     @torch.no_grad()
     def dino_at(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, "N C"]:
-        out = []
-        for chunk in np.array_split(np.asarray(points).reshape(-1, 3), max(1, len(points) // 65536 + 1)):
-            out.append(self.model.language_at_points(self._points_tensor(chunk), self.query_scales[0])[1].cpu().numpy())
-        return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 128), np.float32)
+        pts = np.asarray(points).reshape(-1, 3)
+        return self.model.dino_at_points(self._points_tensor(pts)).cpu().numpy().astype(np.float32)
 
     @torch.no_grad()
     def relevancy_at(self, points: Float[np.ndarray, "N 3"], phrase: str, mask: Optional[Bool[np.ndarray, "N"]] = None,
                      scales: Optional[Sequence[float]] = None) -> PointRelevancy:
+        """Every scale on an even subsample of the considered points (the model's ``scale_search_rays``),
+        then the chosen scale on all points."""
         scales = tuple(scales or self.query_scales)
         pts = self._points_tensor(np.asarray(points).reshape(-1, 3))
-        per_scale = []
-        for s in scales:
-            res = self.model.point_relevancy(pts, phrase, scales=[s])
-            per_scale.append(res.relevancy.detach().cpu().numpy())
-        return relevancy_scale_search(np.stack(per_scale, axis=1), scales, mask)
+        if len(pts) == 0:
+            raise ValueError("no points to query")
+        m = None if mask is None else torch.from_numpy(np.asarray(mask, dtype=bool).reshape(-1)).to(self.device)
+        res = self.model.point_relevancy(pts, phrase, mask=m, scales=scales)
+        return PointRelevancy(relevancy=res.relevancy.detach().cpu().numpy().astype(np.float64), scale=res.scale,
+                              activation=res.activation, per_scale_activation=res.per_scale_activation.numpy())

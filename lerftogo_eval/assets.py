@@ -5,7 +5,6 @@ once per settings and reused by later runs (a rerun of a trained scene only quer
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import shutil
 from pathlib import Path
@@ -111,26 +110,19 @@ def feature_extractors(field_scene: Any, field: str) -> Dict[str, str]:
             "depth": str(getattr(mono, "extractor", "?"))}
 
 
-def load_or_build_scene_cloud(plan: RunPlan, field_scene: Any, made_from: Path, cache: Optional[Path]):
-    """The scene cloud of ``field_scene``, loaded from ``cache`` when it was made from the same source (its file and
-    modification time) with the same settings; otherwise built and stored there. Returns (cloud, reused)."""
-    from grasping.scene_cloud import SceneCloud, SceneCloudConfig, scene_point_cloud
+def load_or_build_scene_cloud(plan: RunPlan, field_scene: Any, model_config: Optional[Path], cache: Optional[Path]):
+    """The scene cloud of ``field_scene`` and whether it was reused: a trained model's is the one cached beside its
+    checkpoint (shared with ``lerftogo-grasp`` and the grasp viewer); the ground truth's is cached at ``cache``,
+    made from the capture's ``transforms.json`` (a re-run should not pay for it again)."""
+    from grasping.scene_cloud import SceneCloudConfig, cached_scene_cloud
 
     c = plan.config
-    stamp = json.dumps(jsonable({"source": made_from, "made": made_from.stat().st_mtime_ns, "field": c.field,
-                                 "cloud": [c.cloud_resolution_scale, c.cloud_max_views]}), sort_keys=True)
-    if cache is not None and cache.is_file():
-        with np.load(cache, allow_pickle=False) as z:
-            if str(z["stamp"]) == stamp:
-                return SceneCloud(z["points"], z["colors"], z["normals"]), True
     cloud_config = SceneCloudConfig()
     if c.cloud_max_views is not None:
         cloud_config.max_views = c.cloud_max_views
     if c.cloud_resolution_scale is not None:
         cloud_config.resolution_scale = c.cloud_resolution_scale
-    cloud = scene_point_cloud(field_scene, cloud_config)
-    if cache is not None:
-        buf = io.BytesIO()
-        np.savez(buf, points=cloud.points, colors=cloud.colors, normals=cloud.normals, stamp=np.array(stamp))
-        write_atomic(cache, buf.getvalue())
-    return cloud, False
+    if model_config is None:
+        return cached_scene_cloud(field_scene, cloud_config, cache=cache,
+                                  source=Path(field_scene.capture_dir) / "transforms.json")
+    return cached_scene_cloud(field_scene, cloud_config)

@@ -78,19 +78,16 @@ class SceneRunner:
         self.gt = GroundTruthSceneConfig().setup(capture_dir)
         if model_config is None:
             self.field_scene = self.gt
-            made_from = self.gt.capture_dir / "transforms.json"
         else:
             from grasping.nerf_scene import NerfSceneConfig
-            from lerftogo_method.training import find_checkpoint
 
             self.field_scene = NerfSceneConfig().setup(model_config)
-            made_from = find_checkpoint(model_config)
         self.timings["scene_setup_s"] = time.perf_counter() - t
         self.feature_source = self.field_scene.feature_source
         self.feature_extractors = feature_extractors(self.field_scene, plan.config.field)
 
         t = time.perf_counter()
-        self.cloud, self.reused_cloud = load_or_build_scene_cloud(plan, self.field_scene, made_from, cloud_cache)
+        self.cloud, self.reused_cloud = load_or_build_scene_cloud(plan, self.field_scene, model_config, cloud_cache)
         self.timings["scene_cloud_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
