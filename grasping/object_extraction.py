@@ -171,7 +171,8 @@ def seed_search(scene: GraspScene, points: Float[np.ndarray, "N 3"], phrase: str
     * the best relevancy is below the floor (``min_relevancy``, else the scene's ``relevancy_floor``):
       the phrase is no closer than the canonical negatives anywhere;
     * where the scene knows its objects (``object_names()``, simulated scenes), another object's phrase
-      is more relevant than the query at the query's own best point, at the same scale. This is what tells
+      is more relevant than the query around the query's own best point (the mean over the foreground
+      points within half the chosen scale), at the same scale. This is what tells
       "red teapot" from the pink teacup it lands on: a saturating sentence encoder puts any object phrase
       far above the generic negatives (0.98 for that pair), but at the teacup "pink teacup" still beats
       "red teapot", while at a present object its own phrase beats every other object's. The comparison is
@@ -185,14 +186,19 @@ def seed_search(scene: GraspScene, points: Float[np.ndarray, "N 3"], phrase: str
                                   f"{search.activation:.2f} < {floor:.2f})")
     rivals = competing_phrases(phrase, scene.object_names())
     if rivals:
-        seed = np.asarray(points).reshape(-1, 3)[int(np.argmax(search.relevancy))][None]
-        # one point, one scale: every phrase is read from the same embedding there
-        at_seed = {p: float(scene.relevancy_at(seed, p, scales=(search.scale,)).relevancy[0]) for p in [phrase, *rivals]}
-        best = max(rivals, key=lambda p: at_seed[p])
-        if at_seed[best] > at_seed[phrase]:
+        pts = np.asarray(points).reshape(-1, 3)
+        seed = pts[int(np.argmax(search.relevancy))]
+        # the seed's neighbourhood at the chosen scale (a ball of half the scale: the object the seed is on), one
+        # scale for every phrase: the same embeddings are read. A single point is not enough on a trained field,
+        # whose embeddings blur between neighbouring objects (0.998 vs 0.997 at one point of a 600-step model).
+        near = pts[np.linalg.norm(pts - seed, axis=1) <= search.scale / 2]
+        around = {p: float(np.mean(scene.relevancy_at(near, p, scales=(search.scale,)).relevancy)) for p in [phrase, *rivals]}
+        best = max(rivals, key=lambda p: around[p])
+        if around[best] > around[phrase]:
             raise ObjectNotFoundError(
-                f"{phrase!r} is not in {scene.name!r}: at its most relevant point the scene's {best!r} fits better "
-                f"(relevancy {at_seed[best]:.3f} > {at_seed[phrase]:.3f} at the {search.scale * 100:.0f} cm scale)")
+                f"{phrase!r} is not in {scene.name!r}: around its most relevant point the scene's {best!r} fits better "
+                f"(mean relevancy {around[best]:.3f} > {around[phrase]:.3f} within {search.scale * 50:.0f} cm, "
+                f"at the {search.scale * 100:.0f} cm scale)")
     return search
 
 

@@ -297,7 +297,7 @@ def test_absence_compares_the_query_with_the_scenes_other_objects():
     scene = _PhraseScene(scores, ["pink teacup", "black mug"])
     cfg = ObjectExtractionConfig()
     # "red teapot" saturates against the generic negatives (0.98 > the 0.8 floor) yet "pink teacup" fits its seed better
-    with pytest.raises(ObjectNotFoundError, match=r"'red teapot' is not in 'stand-in': at its most relevant point the "
+    with pytest.raises(ObjectNotFoundError, match=r"'red teapot' is not in 'stand-in': around its most relevant point the "
                                                   r"scene's 'pink teacup' fits better"):
         seed_search(scene, points, "red teapot", cfg)
     assert seed_search(scene, points, "pink teacup", cfg).activation == pytest.approx(1 / (1 + np.exp(-6.9)))
@@ -315,7 +315,7 @@ def test_absent_object_is_refused_although_the_encoder_saturates(gt_scenes):
     from grasping.object_extraction import ObjectNotFoundError, extract_objects
 
     scene, _ = gt_scenes["mugs"]
-    with pytest.raises(ObjectNotFoundError, match="'red teapot' is not in 'mugs': at its most relevant point the "
+    with pytest.raises(ObjectNotFoundError, match="'red teapot' is not in 'mugs': around its most relevant point the "
                                                   "scene's 'pink teacup' fits better"):
         extract_objects(scene, "red teapot")
     for name in ["mug", *scene.object_names()]:
