@@ -45,6 +45,7 @@ from lerftogo_method.features.oracle import (ROLE_BACKGROUND, ROLE_OBJECT, ROLE_
                                              SceneLabels, scene_labels)
 from lerftogo_method.relevancy import CANONICAL_NEGATIVES, relevancy
 from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
+from robot.hardware.transforms import opengl_to_opencv
 
 __all__ = ["GraspContents", "GroundTruthScene", "GroundTruthSceneConfig", "default_gt_scales"]
 
@@ -182,8 +183,7 @@ class GroundTruthScene:
         t = json.loads((self.capture_dir / "transforms.json").read_text())
         cams = []
         for f in t["frames"]:
-            c2w = np.asarray(f["transform_matrix"], dtype=np.float64)
-            c2w[:3, 1:3] *= -1  # OpenGL -> OpenCV
+            c2w = opengl_to_opencv(np.asarray(f["transform_matrix"], dtype=np.float64))
             cams.append(VirtualCamera(c2w, int(f.get("w", t["w"])), int(f.get("h", t["h"])), float(f.get("fl_x", t["fl_x"])),
                                       float(f.get("fl_y", t["fl_y"])), float(f.get("cx", t["cx"])), float(f.get("cy", t["cy"]))))
         return cams

@@ -26,6 +26,7 @@ import torch
 from jaxtyping import Bool, Float
 
 from grasping.scene import PointRelevancy, SceneView, VirtualCamera
+from robot.hardware.transforms import opencv_to_opengl, opengl_to_opencv
 from grasping.scene_cloud import CACHE_FILE as CLOUD_CACHE_FILE
 from grasping.scene_cloud import write_npz_atomic
 
@@ -94,8 +95,7 @@ class NerfScene:
         from nerfstudio.cameras.cameras import Cameras, CameraType
 
         c2w = np.asarray(camera.c2w, dtype=np.float64)
-        rot = self._R @ c2w[:3, :3]
-        rot[:, 1:3] *= -1  # OpenCV -> OpenGL
+        rot = opencv_to_opengl(self._R @ c2w[:3, :3])
         pos = self.world_to_nerf(c2w[None, :3, 3])[0]
         c2w_ns = torch.from_numpy(np.concatenate([rot, pos[:, None]], axis=1)).float()[None]
         return Cameras(camera_to_worlds=c2w_ns, fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx),
@@ -107,8 +107,7 @@ class NerfScene:
         out = []
         for i in range(len(cams)):
             c2w_ns = cams.camera_to_worlds[i].detach().cpu().numpy().astype(np.float64)
-            rot = self._R.T @ c2w_ns[:3, :3]
-            rot[:, 1:3] *= -1  # OpenGL -> OpenCV
+            rot = opengl_to_opencv(self._R.T @ c2w_ns[:3, :3])
             c2w = np.eye(4)
             c2w[:3, :3], c2w[:3, 3] = rot, self.nerf_to_world(c2w_ns[None, :3, 3])[0]
             out.append(VirtualCamera(c2w, int(cams.width[i]), int(cams.height[i]), float(cams.fx[i]), float(cams.fy[i]),

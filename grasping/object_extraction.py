@@ -34,7 +34,7 @@ from scipy import ndimage
 
 from grasping.flood_fill import FloodFillConfig
 from grasping.foreground import ForegroundConfig, ForegroundProjection, foreground_mask
-from grasping.proposals.hemisphere import look_at_opencv
+from robot.hardware.transforms import look_at_opencv
 from grasping.point_cloud import voxel_downsample
 from grasping.scene import GraspScene, PointRelevancy, SceneView, VirtualCamera
 from grasping.view_normals import view_normals

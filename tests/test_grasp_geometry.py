@@ -25,7 +25,8 @@ from robot.hardware.transforms import rotation_about
 from grasping.proposals import make_proposer, proposer_config
 from grasping.proposals.antipodal import AntipodalConfig
 from grasping.proposals.graspnet import GraspNetUnavailableError
-from grasping.proposals.hemisphere import hemisphere_poses, look_at_opencv, plan_from_hemisphere
+from grasping.proposals.hemisphere import hemisphere_poses, plan_from_hemisphere
+from robot.hardware.transforms import look_at_opencv
 from grasping.proposals.nms import NMSConfig, grasp_nms, rotation_distance
 from grasping.point_cloud import (
     PointCloudConfig,

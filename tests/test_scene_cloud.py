@@ -15,7 +15,7 @@ from typing import List, Optional, Tuple
 import numpy as np
 import pytest
 
-from grasping.proposals.hemisphere import look_at_opencv
+from robot.hardware.transforms import look_at_opencv
 from grasping.scene import SceneView, VirtualCamera
 from grasping.scene_cloud import (SceneCloudConfig, cached_scene_cloud, cloud_from_views, consistent_points,
                                   depth_normals, render_cloud_views)

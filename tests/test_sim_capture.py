@@ -13,7 +13,7 @@ import pytest
 from PIL import Image
 
 from robot.capture.camera import CameraIntrinsics
-from robot.capture.trajectory import opengl_to_opencv
+from robot.hardware.transforms import opengl_to_opencv
 from robot.sim.capture import SimCaptureConfig, run_sim_capture
 from robot.sim.primitives import TriangleMesh
 

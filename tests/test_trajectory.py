@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from robot.capture.trajectory import HemisphereTrajectoryConfig, look_at_opencv, opencv_to_opengl, opengl_to_opencv
+from robot.capture.trajectory import HemisphereTrajectoryConfig
+from robot.hardware.transforms import look_at_opencv, opencv_to_opengl, opengl_to_opencv
 
 
 def test_default_matches_paper_geometry():

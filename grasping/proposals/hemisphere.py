@@ -15,6 +15,7 @@ import numpy as np
 from jaxtyping import Bool, Float
 
 from robot.hardware.grasp_row import check_grasps, empty_grasps
+from robot.hardware.transforms import look_at_opencv
 from grasping.proposals.nms import NMSConfig, grasp_nms
 
 __all__ = ["ViewGraspPlanner", "hemisphere_poses", "look_at_opencv", "plan_from_hemisphere"]
@@ -33,21 +34,6 @@ class ViewGraspPlanner(Protocol):
         """World-frame grasps (graspnetAPI rows, score = the planner's confidence) for a cloud seen from
         ``camera_pose``; ``object_mask`` optionally limits grasps to one object's points."""
         ...
-
-
-def look_at_opencv(eye: Float[np.ndarray, "3"], target: Float[np.ndarray, "3"], up: Sequence[float] = (0, 0, 1)) -> Float[np.ndarray, "4 4"]:
-    """Camera-to-world pose (OpenCV: x right, y down, z towards ``target``)."""
-    eye, target, up_v = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up_v)
-    if np.linalg.norm(x) < 1e-6:  # looking straight down/up: any right vector will do
-        x = np.cross(z, np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
-    return T
 
 
 def hemisphere_poses(

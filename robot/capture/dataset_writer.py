@@ -27,7 +27,7 @@ from jaxtyping import Float, UInt8
 from PIL import Image
 
 from robot.capture.camera import CameraIntrinsics
-from robot.capture.trajectory import opencv_to_opengl
+from robot.hardware.transforms import opencv_to_opengl
 from robot.files import os_error_sentence
 
 DEPTH_UNIT_SCALE = 1e-3

@@ -24,35 +24,7 @@ from typing import Optional, Tuple
 import numpy as np
 from jaxtyping import Float
 
-#: Flips the y and z axes: OpenCV camera (x right, y down, z forward) <-> OpenGL/nerfstudio (x right, y up, z back).
-OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
-
-
-def look_at_opencv(
-    eye: Float[np.ndarray, "3"], target: Float[np.ndarray, "3"], up: Float[np.ndarray, "3"] = np.array([0.0, 0.0, 1.0])
-) -> Float[np.ndarray, "4 4"]:
-    """Camera-to-world pose (OpenCV axes) of a camera at ``eye`` looking at ``target`` with no roll."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    forward = target - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9:
-        raise ValueError("look-at is undefined when looking along the up vector")
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
-    return pose
-
-
-def opencv_to_opengl(c2w_opencv: Float[np.ndarray, "*batch 4 4"]) -> Float[np.ndarray, "*batch 4 4"]:
-    """Camera-to-world in OpenCV axes -> the same camera in nerfstudio's OpenGL axes."""
-    return np.asarray(c2w_opencv) @ OPENCV_TO_OPENGL
-
-
-def opengl_to_opencv(c2w_opengl: Float[np.ndarray, "*batch 4 4"]) -> Float[np.ndarray, "*batch 4 4"]:
-    return np.asarray(c2w_opengl) @ OPENCV_TO_OPENGL
-
+from robot.hardware.transforms import look_at_opencv, opencv_to_opengl
 
 @dataclass
 class CaptureTrajectory:

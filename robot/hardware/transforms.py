@@ -1,4 +1,9 @@
-"""Rigid transforms and rotations (metres, radians, 4x4 homogeneous matrices): the one place they are written."""
+"""Rigid transforms, rotations and camera axis conventions (metres, radians, 4x4 homogeneous matrices): the one
+place they are written.
+
+Camera poses are camera-to-world matrices named by their axes: OpenCV (x right, y down, z forward: hand-eye
+calibration, our renderers, every grasping-stage camera) and OpenGL (x right, y up, z back: nerfstudio's
+``transforms.json`` and its ``Cameras``). One flip of the y and z columns turns either into the other."""
 
 from __future__ import annotations
 
@@ -8,7 +13,42 @@ from typing import Tuple
 import numpy as np
 from jaxtyping import Float
 
-__all__ = ["orthonormalize", "rigid_inverse", "rot_z", "rotation_about", "translation"]
+__all__ = ["OPENCV_TO_OPENGL", "look_at_opencv", "opencv_to_opengl", "opengl_to_opencv", "orthonormalize", "rigid_inverse",
+           "rot_z", "rotation_about", "translation"]
+
+OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
+"""Flips the y and z axes: OpenCV camera <-> OpenGL/nerfstudio camera (its own inverse)."""
+
+
+def opencv_to_opengl(c2w_opencv: Float[np.ndarray, "*batch 4 4"]) -> Float[np.ndarray, "*batch 4 4"]:
+    """Camera-to-world in OpenCV axes -> the same camera in OpenGL (nerfstudio) axes. Also takes 3x3 rotations."""
+    c2w = np.asarray(c2w_opencv, dtype=np.float64)
+    return c2w @ OPENCV_TO_OPENGL[: c2w.shape[-1], : c2w.shape[-1]]
+
+
+def opengl_to_opencv(c2w_opengl: Float[np.ndarray, "*batch 4 4"]) -> Float[np.ndarray, "*batch 4 4"]:
+    """Camera-to-world in OpenGL axes -> OpenCV axes (the same flip)."""
+    return opencv_to_opengl(c2w_opengl)
+
+
+def look_at_opencv(eye: Float[np.ndarray, "3"], target: Float[np.ndarray, "3"],
+                   up: Tuple[float, float, float] | np.ndarray = (0.0, 0.0, 1.0)) -> Float[np.ndarray, "4 4"]:
+    """Camera-to-world pose (OpenCV axes) of a camera at ``eye`` looking at ``target`` with no roll about ``up``.
+    Looking along ``up`` (straight down at a table) leaves the roll free: the image's x is then taken across world
+    y (or world x when looking along y), so a top-down view has a defined orientation instead of an error."""
+    eye, target, up_v = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    z = target - eye
+    norm = np.linalg.norm(z)
+    if norm < 1e-12:
+        raise ValueError("look-at needs a target away from the eye")
+    z = z / norm
+    x = np.cross(z, up_v)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0]))
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
+    return T
 
 
 def translation(xyz: Tuple[float, float, float] | np.ndarray) -> Float[np.ndarray, "4 4"]:

@@ -29,7 +29,8 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from robot.capture.blur import BlurFilterConfig, BlurReport
 from robot.capture.camera import CameraIntrinsics
 from robot.capture.dataset_writer import NerfstudioDatasetWriter, frame_name
-from robot.capture.trajectory import HemisphereTrajectoryConfig, look_at_opencv
+from robot.capture.trajectory import HemisphereTrajectoryConfig
+from robot.hardware.transforms import look_at_opencv
 from robot.sim.primitives import TriangleMesh
 from robot.sim.renderer import BACKGROUND_ID, TABLE_INSTANCE_ID, TABLE_PART_ID, RenderConfig, SceneRenderer
 from robot.sim.scene import Scene, load_scene
