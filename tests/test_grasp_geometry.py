@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -318,6 +319,9 @@ def test_nms_merges_duplicates_and_flipped_twins():
     np.testing.assert_allclose(kept[:, 0], [0.9, 0.3, 0.2])
     assert len(grasp_nms(g, NMSConfig(0.001, 30.0))) == 5  # 1 mm: nothing is that close but R0/quarter (90 deg apart)
     assert len(grasp_nms(g[:0])) == 0
+    # the same centre and rotation at another depth is another grasp: the fingertips are 3 cm apart
+    deep = make_grasps([0.5, 0.4], 0.04, 0.02, np.array([0.01, 0.04]), np.stack([R0, R0]), np.array([[0, 0, 0.1]] * 2))
+    assert len(grasp_nms(deep, NMSConfig(0.02, 30.0))) == 2
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -454,6 +458,28 @@ def test_a_thin_stem_under_a_wide_bowl_gets_side_grasps():
     cfg = AntipodalConfig()
     w = res.grasps[on_stem, 1] - cfg.width_margin  # across the stem, the closing axis within the friction cone of it
     assert np.all((w >= 0.009 - 1e-9) & (w <= 0.009 / math.cos(math.atan(cfg.friction_coef)) + 4 * cfg.bin_size))
+
+
+def test_a_cork_above_a_wider_lip_gets_a_pinch_of_its_own():
+    """A wine bottle's top: a 2.1 cm cork stands 1.3 cm above a 3.2 cm lip. The deepest clear grasp from above
+    closes on the lip; the tip rule keeps the shallower one whose pads hold the cork alone (fingertips above the lip)."""
+    neck = vertical_cylinder_cloud((0, 0), 0.016, 0.20, 0.292)
+    cork = vertical_cylinder_cloud((0, 0), 0.0105, 0.292, 0.305)
+    pts, nrm, lab = scene(neck, cork)
+
+    def cork_pinches(cfg):
+        g = cfg.setup().propose_detailed(pts, nrm, lab >= 1).grasps
+        R, t = rotations(g), translations(g)
+        tips = t + g[:, 3, None] * R[:, :, 0]
+        from_above = R[:, 2, 0] < -0.9
+        return g[from_above & (tips[:, 2] > 0.292 + 1e-3) & (g[:, 1] - cfg.width_margin < 0.025)], pts
+
+    cfg = AntipodalConfig()
+    pinches, _ = cork_pinches(cfg)
+    assert len(pinches) >= 1
+    assert_clear_of_the_cloud(pinches, pts)
+    none, _ = cork_pinches(replace(cfg, tip_width_step=None))
+    assert len(none) == 0  # deepest only: every grasp from above reaches the lip
 
 
 def test_a_flat_handle_is_pinched_from_above_near_the_fingertips():

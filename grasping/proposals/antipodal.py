@@ -26,7 +26,8 @@ a proposal is clear for the motion planner and the simulated fingers too.
    the table (fingers ``finger_table_margin`` above it, palm and body ``gripper_table_margin``). Points within
    ``table_band`` of the table plane are the table (its plane stands in for them); the band widens to the
    cloud's own table noise (``table_noise_factor`` x the robust spread of the points near the plane), so a
-   NeRF's rough table does not block every pinch. The deepest clear depth is kept per orientation.
+   NeRF's rough table does not block every pinch. The deepest clear depth is kept per orientation, and the
+   deepest of the shallower ones whose run is narrower by ``tip_width_step`` (a tip beyond a wider part).
 5. **Friction and confidence.** A contact's normal is the mean normal of the points at its end of the run
    (``contact_patch``): both must lie within the friction cone (``friction_coef``) about the pads' push, which
    also rejects single walls and corners. A run thinner than ``thin_width`` (a wire, a stick) has no usable
@@ -83,8 +84,10 @@ class AntipodalConfig:
     min_reach_alignment: float = -0.6
     """Lowest ``x . u`` tried, ``u`` the unit vector from the arm's shoulder to the seed: an approach pointing
     back at the arm cannot be executed."""
-    depths: Tuple[float, ...] = (0.003, 0.01, 0.02, 0.03, 0.04)
-    """Fingertip depths beyond the seed tried (at most the gripper's ``max_depth``: contacts on the pads)."""
+    depths: Tuple[float, ...] = (0.003, 0.006, 0.01, 0.015, 0.02, 0.03, 0.04)
+    """Fingertip depths beyond the seed tried (at most the gripper's ``max_depth``: contacts on the pads). Finer where
+    shallow: a part that stands 1 cm above a wider one (a cork over a bottle's lip) is held only by fingertips
+    that stop between the two, a window of a few millimetres."""
     bin_size: float = 0.0005
     """Cross-section bins along the closing axis (the contacts' resolution)."""
     max_gap: float = 0.006
@@ -121,6 +124,9 @@ class AntipodalConfig:
     confidence_weights: Tuple[float, float] = (0.7, 0.3)
     """(alignment, contact); they should sum to 1."""
     max_per_seed: int = 6
+    tip_width_step: Optional[float] = 0.004
+    """A shallower grasp whose material between the pads is this much narrower than the deepest grasp's (same
+    seed and orientation) holds another part (a tip beyond a wider one) and is kept beside it; None: deepest only."""
     nms: NMSConfig = field(default_factory=lambda: NMSConfig(translation_threshold=0.006, rotation_threshold_deg=15.0))
     """Merges near-duplicates only: the ranking, not the sampler, picks among nearby grasps on different parts."""
     seed: int = 0
@@ -270,9 +276,12 @@ class AntipodalProposer:
             out = self._at_seed(p0, xs, ys, _unit(major), scene, scene.object_rows[np.asarray(rp, np.int64)], near, far, up, h)
             if out is None:
                 continue
-            R, t, width, depth, align, contact = out
+            R, t, width, depth, align, contact, is_tip = out
             conf = np.clip(cfg.confidence_weights[0] * align + cfg.confidence_weights[1] * contact, 0, 1)
-            keep = np.argsort(-conf, kind="stable")[: cfg.max_per_seed]
+            # the cap applies to the deepest grasps and to the tips separately: a tip's pads hold less material, so
+            # its contact share (and confidence) is lower by construction, and the ranking, not the cap, must judge it
+            order = np.argsort(-conf, kind="stable")
+            keep = np.concatenate([order[~is_tip[order]][: cfg.max_per_seed], order[is_tip[order]][: cfg.max_per_seed]])
             rows.append(make_grasps(conf[keep], width[keep], g.finger_width, depth[keep], R[keep], t[keep], -1))
             seed_of.append(np.full(len(keep), s))
             aligns.append(align[keep])
@@ -285,7 +294,8 @@ class AntipodalProposer:
         return AntipodalProposals(grasps[kept], seed_of[kept], align[kept], contact[kept])
 
     def _at_seed(self, p0, xs, ys, major, scene: "_Obstacles", run_pts: np.ndarray, near: np.ndarray, far: np.ndarray, up, h):
-        """Every orientation's deepest clear grasp at one seed: (R, t, width, depth, alignment, contact), or None.
+        """Every orientation's deepest clear grasp at one seed, and its tip grasp where there is one: (R, t, width,
+        depth, alignment, contact, is_tip), or None.
 
         Cheapest tests first: the cross-section (object points near the seed), the contact normals, the table
         (analytic), then the fingers against the fine cloud and the palm and body against the coarse one, each on
@@ -366,6 +376,15 @@ class AntipodalProposer:
         if len(o_ok) == 0:
             return None
         di = chosen[o_ok]
+        n_deepest = len(o_ok)
+        if cfg.tip_width_step is not None:
+            # A tip: a shallower clear depth whose run is narrower than the deepest one's holds other material (a
+            # cork above a bottle's lip, a nib beyond its barrel); the deepest such depth is kept too.
+            tip = np.zeros_like(ok)
+            tip[:, o_ok] = ok[:, o_ok] & (w_c[:, o_ok] < w_c[di, o_ok][None] - cfg.tip_width_step)
+            tip_d = np.where(tip.any(axis=0), np.argmax(tip, axis=0), -1)
+            o_tip = np.flatnonzero(tip_d >= 0)
+            o_ok, di = np.concatenate([o_ok, o_tip]), np.concatenate([di, tip_d[o_tip]])
 
         # 5: confidence of the chosen grasps.
         want = np.full(D * O, -1, dtype=np.int64)
@@ -375,7 +394,8 @@ class AntipodalProposer:
         contact = self._contact(k[sel], a_s[rr[sel]], depths[di], len(o_ok))
         R = np.stack([xs[o_ok], ys[o_ok], zs[o_ok]], axis=2)
         t = p0[None] + shift[di, o_ok][:, None] * ys[o_ok]
-        return R, t, width[di, o_ok], depths[di], align.reshape(D, O)[di, o_ok], contact
+        is_tip = np.arange(len(o_ok)) >= n_deepest
+        return R, t, width[di, o_ok], depths[di], align.reshape(D, O)[di, o_ok], contact, is_tip
 
     def _blocked(self, ok, p0, xs, ys, zs, pts, shift, half_o, w_c, depths, margin, fingers: bool) -> np.ndarray:
         """(D, O): the open (depth, orientation) pairs whose gripper boxes hold one of ``pts``."""

@@ -1,6 +1,8 @@
 """Non-maximum suppression of grasps: merge near-duplicates proposed from several virtual views.
 
-Two grasps are duplicates when their centres are closer than ``translation_threshold`` and their
+Two grasps are duplicates when their fingertips (the centre moved ``depth`` along the approach: where the
+gripper actually is, so a shallow pinch of a cork and a deep grasp of the neck below it are not one grasp)
+are closer than ``translation_threshold`` and their
 rotations differ by less than ``rotation_threshold``, where a parallel-jaw grasp and the same grasp
 turned 180 deg about its approach axis count as the same rotation (the jaws are symmetric: ``y`` and
 ``z`` flip, the gripper does not change). Greedy, highest score first: a kept grasp suppresses its
@@ -19,7 +21,7 @@ from jaxtyping import Float, Int
 from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
-from robot.hardware.grasp_row import SCORE, rotations, translations
+from robot.hardware.grasp_row import DEPTH, SCORE, rotations, translations
 
 __all__ = ["NMSConfig", "grasp_nms", "nms_indices", "rotation_distance"]
 
@@ -27,7 +29,7 @@ __all__ = ["NMSConfig", "grasp_nms", "nms_indices", "rotation_distance"]
 @dataclass
 class NMSConfig:
     translation_threshold: float = 0.02
-    """Metres between grasp centres."""
+    """Metres between the grasps' fingertip midpoints."""
     rotation_threshold_deg: float = 30.0
     """Geodesic angle between rotations, the smaller of the grasp's and its 180-deg-flipped twin's."""
 
@@ -52,9 +54,10 @@ def nms_indices(grasps: Float[np.ndarray, "N 17"], config: Optional[NMSConfig] =
     order = np.lexsort((np.arange(n), -grasps[:, SCORE]))
     rank = np.empty(n, dtype=np.int64)
     rank[order] = np.arange(n)
-    pairs = cKDTree(translations(grasps)).query_pairs(cfg.translation_threshold, output_type="ndarray")
+    R = rotations(grasps)
+    tips = translations(grasps) + grasps[:, DEPTH, None] * R[:, :, 0]
+    pairs = cKDTree(tips).query_pairs(cfg.translation_threshold, output_type="ndarray")
     if len(pairs):
-        R = rotations(grasps)
         ang = rotation_distance(R[pairs[:, 0]], R[pairs[:, 1]])
         pairs = pairs[ang < math.radians(cfg.rotation_threshold_deg)]
     if len(pairs) == 0:
