@@ -82,12 +82,12 @@ def _load_scene(args: GraspCliArgs):
 
 def resolve_query(args: GraspCliArgs, scene_objects: List[str], console: Console) -> Tuple[str, str, Optional[dict]]:
     """(object, part, llm provenance) from --query or --task."""
-    from grasping.scene import parse_query
+    from lerftogo_method.query_text import parse_object_part
 
     if (args.query is None) == (args.task is None):
         raise ValueError("give exactly one of --query 'object; part' or --task 'what to do'")
     if args.query is not None:
-        obj, part = parse_query(args.query)
+        obj, part = parse_object_part(args.query)
         return obj, part, None
     from grasping.task_planner import LLMPlannerConfig
     from grasping.task_planner.cli import split_objects
@@ -133,9 +133,9 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
         return fail(f"--semantic-weight must lie in [0, 1], got {args.semantic_weight}", EXIT_BAD_INPUT)
     if args.query is not None:  # a malformed query fails before the (slow) scene is loaded
         try:
-            from grasping.scene import parse_query
+            from lerftogo_method.query_text import parse_object_part
 
-            parse_query(args.query)
+            parse_object_part(args.query)
         except ValueError as e:
             return fail(str(e), EXIT_BAD_INPUT)
     t0 = time.perf_counter()

@@ -34,7 +34,8 @@ from robot.hardware.grasp_row import check_grasps, depths, rotations, translatio
 from grasping.grasp_query import GraspQueryConfig, GraspQueryResult, NoGraspError, run_grasp_query
 from grasping.object_extraction import ObjectNotFoundError
 from grasping.ranking import RankedGrasps, RankingConfig
-from grasping.scene import GraspScene, parse_query
+from grasping.scene import GraspScene
+from lerftogo_method.query_text import parse_object_part
 from grasping.scene_cloud import SceneCloud, cached_scene_cloud
 from robot.cli_exit import exit_with
 from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
@@ -256,7 +257,7 @@ class GraspViewer:
             if self.gui_query.value != text:  # a query from code (--query, tests) shows in the box too
                 self.gui_query.value = text
             try:
-                obj, part = parse_query(text)
+                obj, part = parse_object_part(text)
                 self._set_status(f"running *{_escape_md(text)}* ...")
                 result = run_grasp_query(self.scene, obj, part, replace(self.config.grasp, ranking=self.ranking), cloud=self.cloud,
                                          progress=lambda stage: self._set_status(f"running *{_escape_md(text)}*: {_escape_md(stage.replace('_', ' '))} ..."))
@@ -492,7 +493,7 @@ def main(args: GraspViewerCliArgs, console: Optional[Console] = None, serve_fore
     console = console or Console(width=120)
     try:
         if args.query is not None:
-            parse_query(args.query)  # fail before the slow loading
+            parse_object_part(args.query)  # fail before the slow loading
         with console.status("loading the scene"):
             scene = load_scene(args.load_config, args.scene_gt)
         with console.status("building the scene point cloud"):

@@ -19,7 +19,7 @@ from typing import Dict, List, Optional, Protocol, Sequence, Tuple, runtime_chec
 import numpy as np
 from jaxtyping import Bool, Float
 
-__all__ = ["GraspScene", "PointRelevancy", "SceneView", "VirtualCamera", "parse_query", "relevancy_scale_search"]
+__all__ = ["GraspScene", "PointRelevancy", "SceneView", "VirtualCamera", "relevancy_scale_search"]
 
 
 @dataclass(frozen=True)
@@ -132,16 +132,6 @@ class GraspScene(Protocol):
     def object_names(self) -> List[str]:
         """Names of the objects in the scene when known (simulated scenes), else an empty list."""
         ...
-
-
-def parse_query(query: str) -> Tuple[str, str]:
-    """``"mug; handle"`` -> ``("mug", "handle")``. The grasping stage needs both halves."""
-    if not isinstance(query, str) or ";" not in query:
-        raise ValueError(f"the query {query!r} has no part: write it as 'object; part', e.g. 'mug; handle'")
-    obj, part = (s.strip() for s in query.split(";", 1))
-    if not obj or not part or ";" in part:
-        raise ValueError(f"the query {query!r} must be exactly 'object; part' with both halves non-empty")
-    return obj, part
 
 
 def relevancy_scale_search(per_scale: Float[np.ndarray, "N S"], scales: Sequence[float],

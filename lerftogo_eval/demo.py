@@ -25,7 +25,7 @@ from lerftogo_eval.plan import (MAIN_VARIANT, BenchConfig, BenchError, CaptureSe
                                 quiet_dependency_warnings)
 from lerftogo_eval.runner import run_bench
 from lerftogo_eval.suite import BenchQuery, BenchSuite, canonical_part
-from grasping.scene import parse_query
+from lerftogo_method.query_text import parse_object_part
 from robot.cli_exit import exit_with
 from robot.sim.scene import Scene, SceneError, load_scene
 
@@ -111,7 +111,7 @@ def _summary(report: Dict[str, Any], output: Path, wall: float, console: Console
 def main(config: DemoConfig, console: Console = CONSOLE) -> int:
     start = time.perf_counter()
     try:
-        obj, part = parse_query(config.query)
+        obj, part = parse_object_part(config.query)
         scene = load_scene(config.scene)
         expect_object, expect_part = _expectation(scene, obj, part)
         query = BenchQuery(scene.name, obj, part, expect_object, expect_part)

@@ -40,36 +40,13 @@ from nerfstudio.viewer.viewer_elements import ViewerButton, ViewerControl, Viewe
 from torch import Tensor
 
 from lerftogo_method.features.pca import fit_pca
+from lerftogo_method.query_text import MAX_QUERY_PHRASES, QUERY_SEPARATOR, QueryError, parse_query  # noqa: F401  (the viewer's query rules)
 
 if TYPE_CHECKING:
     from lerftogo_method.lerftogo_model import LerfTogoModel
 
-QUERY_SEPARATOR = ";"
-MAX_QUERY_PHRASES = 2
-"""``object; part``: the object phrase, then optionally the part phrase."""
 SLOW_FRAME_S = 10.0
 """A full-resolution frame slower than this gets the hint to lower *Max res*."""
-
-
-class QueryError(ValueError):
-    """A query the model cannot run; the message is one sentence for the viewer's status line."""
-
-
-def parse_query(text: str, max_phrases: int = MAX_QUERY_PHRASES) -> List[str]:
-    """``"blue mug; handle"`` -> ``["blue mug", "handle"]``; ``"mug"`` -> ``["mug"]``; blank -> ``[]`` (clears).
-
-    Whitespace around phrases is dropped and inner runs of whitespace collapse to one space. Raises
-    :class:`QueryError` for an empty phrase (``"mug;"``, ``"; handle"``) or more than ``max_phrases``.
-    """
-    if not text or not text.strip():
-        return []
-    phrases = [" ".join(part.split()) for part in text.split(QUERY_SEPARATOR)]
-    if any(not p for p in phrases):
-        raise QueryError(f"query {text.strip()!r} has an empty phrase; write 'object' or 'object; part'")
-    if len(phrases) > max_phrases:
-        raise QueryError(f"query {text.strip()!r} has {len(phrases)} phrases; at most {max_phrases} "
-                         f"('object; part') are allowed")
-    return phrases
 
 
 def describe_outputs(phrases: List[str]) -> str:

@@ -13,7 +13,8 @@ import torch
 
 from robot.hardware.grasp_row import make_grasps
 from grasping.ranking import grasp_volume_median, points_in_grasp_volumes
-from grasping.scene import VirtualCamera, parse_query, relevancy_scale_search
+from grasping.scene import VirtualCamera, relevancy_scale_search
+from lerftogo_method.query_text import parse_object_part as parse_query
 from robot.hardware.gripper import DEFAULT_GRIPPER
 
 # The paper's object/part queries (appendix table) for three scenes, with the object id and part name
@@ -39,8 +40,8 @@ def test_parse_query(text, expected):
     assert parse_query(text) == expected
 
 
-@pytest.mark.parametrize("text, message", [("mug", "has no part"), ("mug;", "both halves"), ("; handle", "both halves"),
-                                           ("a; b; c", "exactly")])
+@pytest.mark.parametrize("text, message", [("mug", "has no part"), ("mug;", "empty phrase"), ("; handle", "empty phrase"),
+                                           ("a; b; c", "at most 2"), ("", "has no part")])
 def test_parse_query_rejects_bad_queries(text, message):
     with pytest.raises(ValueError, match=message):
         parse_query(text)
