@@ -42,6 +42,7 @@ the ground-truth scene builds it the same way; ``lerftogo_method`` imports nothi
 from __future__ import annotations
 
 import dataclasses
+import math
 import io
 import json
 import os
@@ -56,9 +57,10 @@ from rich.console import Console
 
 from grasping.point_cloud import PointCloudConfig, crop_box, radius_outlier_removal, statistical_outlier_removal, voxel_downsample
 from grasping.scene import GraspScene, SceneView, VirtualCamera
+from grasping.view_normals import view_normals
 
 __all__ = ["SceneCloud", "SceneCloudConfig", "cached_scene_cloud", "cloud_from_views", "consistent_points",
-           "depth_normals", "render_cloud_views", "scene_point_cloud"]
+           "render_cloud_views", "scene_point_cloud"]
 
 CACHE_FILE = "scene_cloud.npz"
 CACHE_FORMAT = 2
@@ -105,43 +107,6 @@ class SceneCloud:
 
 
 # -- per view --------------------------------------------------------------------------------------
-def depth_normals(view: SceneView) -> Tuple[Float[np.ndarray, "H W 3"], Bool[np.ndarray, "H W"]]:
-    """Normals from the gradients of a view's deprojected depth, facing its camera, and where they exist.
-
-    Central differences where both neighbours are valid, one-sided at a valid/invalid border; pixels with
-    no valid neighbour along an axis get no normal.
-    """
-    p, ok = view.points.astype(np.float64), view.valid
-
-    def gradient(axis: int) -> Tuple[np.ndarray, np.ndarray]:
-        fwd = np.zeros_like(p)
-        bwd = np.zeros_like(p)
-        has_fwd = np.zeros(ok.shape, bool)
-        has_bwd = np.zeros(ok.shape, bool)
-        sl = [slice(None)] * 2
-        lo, hi = list(sl), list(sl)
-        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
-        lo, hi = tuple(lo), tuple(hi)
-        fwd[lo] = p[hi] - p[lo]
-        has_fwd[lo] = ok[hi] & ok[lo]
-        bwd[hi] = p[hi] - p[lo]
-        has_bwd[hi] = ok[hi] & ok[lo]
-        both = has_fwd & has_bwd
-        g = np.where(both[..., None], 0.5 * (fwd + bwd), np.where(has_fwd[..., None], fwd, bwd))
-        return g, has_fwd | has_bwd
-
-    du, ok_u = gradient(1)
-    dv, ok_v = gradient(0)
-    n = np.cross(du, dv)
-    norm = np.linalg.norm(n, axis=-1)
-    has = ok & ok_u & ok_v & (norm > 1e-12)
-    n = n / np.maximum(norm, 1e-12)[..., None]
-    to_camera = view.camera.position - p
-    flip = np.einsum("hwc,hwc->hw", n, to_camera) < 0
-    n[flip] *= -1
-    return n, has
-
-
 def _view_angle_ok(view: SceneView, normals: np.ndarray, has: np.ndarray, max_angle_deg: float) -> np.ndarray:
     to_camera = view.camera.position - view.points
     dist = np.maximum(np.linalg.norm(to_camera, axis=-1), 1e-12)
@@ -215,7 +180,8 @@ def cloud_from_views(scene: GraspScene, views: List[SceneView], config: Optional
     trusted: List[np.ndarray] = []
     normals: List[np.ndarray] = []
     for view in views:
-        nrm, has = depth_normals(view)
+        # every neighbour counts (no discontinuity test): the grazing rule below drops silhouette pixels
+        nrm, has = view_normals(view, max_slope=math.inf)
         ok = _view_angle_ok(view, nrm, has, cfg.max_view_angle_deg)
         spread = getattr(view, "depth_spread", None)
         if spread is not None:

@@ -17,8 +17,9 @@ import pytest
 
 from robot.hardware.transforms import look_at_opencv
 from grasping.scene import SceneView, VirtualCamera
+from grasping.view_normals import view_normals
 from grasping.scene_cloud import (SceneCloudConfig, cached_scene_cloud, cloud_from_views, consistent_points,
-                                  depth_normals, render_cloud_views)
+                                  render_cloud_views)
 
 BOX_LO, BOX_HI = np.array([-0.04, -0.04, 0.0]), np.array([0.04, 0.04, 0.12])
 
@@ -90,7 +91,7 @@ def _surface_distance(p: np.ndarray) -> np.ndarray:
 def test_depth_normals_are_the_surface_normals_facing_the_camera():
     scene = BoxOnTable()
     view = scene.render(scene.cams[0])
-    n, has = depth_normals(view)
+    n, has = view_normals(view, max_slope=math.inf)
     p = view.points
 
     def interior(m: np.ndarray) -> np.ndarray:  # the pixel and its 4 neighbours on the same face
