@@ -18,7 +18,7 @@ from robot.hardware.grasp_row import check_grasps, empty_grasps
 from robot.hardware.transforms import look_at_opencv
 from grasping.proposals.nms import NMSConfig, grasp_nms
 
-__all__ = ["ViewGraspPlanner", "hemisphere_poses", "look_at_opencv", "plan_from_hemisphere"]
+__all__ = ["ViewGraspPlanner", "hemisphere_poses", "plan_from_hemisphere"]
 
 
 @runtime_checkable
