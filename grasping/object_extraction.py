@@ -36,7 +36,7 @@ from grasping.flood_fill import FloodFillConfig
 from grasping.foreground import ForegroundConfig, ForegroundProjection, foreground_mask
 from robot.hardware.transforms import look_at_opencv
 from grasping.point_cloud import voxel_downsample
-from grasping.scene import GraspScene, PointRelevancy, SceneView, VirtualCamera
+from grasping.scene import MAX_DEPTH_SPREAD, GraspScene, PointRelevancy, SceneView, VirtualCamera
 from grasping.view_normals import view_normals
 
 __all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "competing_phrases", "extract_objects",
@@ -264,11 +264,13 @@ def object_centric_cloud(scene: GraspScene, seed: np.ndarray, config: ObjectExtr
     ``object_crop_radius`` of ``seed``. The top-down view is where the seed was found: without it a seed
     on a part the side views cannot see (a brush's bristles under its back) has no cloud around it. Normals
     come from each view's own depth (:func:`grasping.view_normals.view_normals`); points without one get
-    zero normals."""
+    zero normals. Pixels without a single depth (:data:`grasping.scene.MAX_DEPTH_SPREAD`) give no point."""
     pts, cols, feats, nrms = [], [], [], []
     views = [scene.render(cam, with_dino=True) for cam in orbit_cameras(seed, config)] + ([top_down] if top_down is not None else [])
     for view in views:
         m = view.valid & (np.linalg.norm(view.points - seed, axis=-1) <= config.object_crop_radius)
+        if view.depth_spread is not None:  # no single depth (a NeRF's haze): the scene cloud's rule
+            m &= view.depth_spread <= MAX_DEPTH_SPREAD
         if view.dino is None:
             raise ValueError(f"scene {scene.name!r} renders no DINO features; object extraction needs them")
         n, _ = view_normals(view)

@@ -19,7 +19,17 @@ from typing import Dict, List, Optional, Protocol, Sequence, Tuple, runtime_chec
 import numpy as np
 from jaxtyping import Bool, Float
 
-__all__ = ["GraspScene", "PointRelevancy", "SceneView", "VirtualCamera", "relevancy_scale_search"]
+__all__ = ["GraspScene", "MAX_DEPTH_SPREAD", "PointRelevancy", "SceneView", "VirtualCamera", "relevancy_scale_search"]
+
+MAX_DEPTH_SPREAD = 0.01
+"""Metres: a pixel whose ray spreads the middle half of its weight (:attr:`SceneView.depth_spread`) over more than
+this has no single depth, and neither the scene cloud nor an object's cloud takes its point. Measured on the
+cpu-fast Tools NeRF (25 training views, ground-truth meshes): pixels with a spread under 6 mm lie on a surface
+(0.4 % farther than 5 mm from it), 6-10 mm ones mostly (21 % farther than 5 mm, 3 % farther than 1 cm), 10-20 mm
+ones are the haze over flat objects and the "tent" a briefly trained NeRF spreads from an object's top edge to the
+table (67 % farther than 5 mm): the tent is what blocked every finger beside a measuring tape or a screwdriver
+handle. The value is the grasping stage's own precision (a pad's clearance plus a width margin, about 1 cm), not
+fitted to a scene."""
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,8 @@ Which pixels are trusted, in order (each a generic rule, no scene-specific value
    ``max_depth_spread``; the depth itself is the median of that distribution). A ray through the haze a
    briefly trained NeRF leaves over flat objects and around object bases spreads its weight over
    centimetres and has no single depth (measured on the cpu-fast Tools model: a quarter of its pixels
-   land more than 1 cm from every surface, almost all of them rays with a spread above 2 cm).
+   land more than 1 cm from every surface, almost all of them rays with a spread above 2 cm; those between 1 and
+   2 cm are most of the rest: :data:`grasping.scene.MAX_DEPTH_SPREAD`).
 2. **not grazing**: the normal from the depth image's gradients (see below) makes less than
    ``max_view_angle_deg`` with the view ray. Pixels across a depth discontinuity (silhouettes: the
    "flying pixels" between an object and what lies behind it) have such a normal, as have surfaces seen
@@ -56,7 +57,7 @@ from jaxtyping import Bool, Float
 from rich.console import Console
 
 from grasping.point_cloud import PointCloudConfig, crop_box, radius_outlier_removal, statistical_outlier_removal, voxel_downsample
-from grasping.scene import GraspScene, SceneView, VirtualCamera
+from grasping.scene import MAX_DEPTH_SPREAD, GraspScene, SceneView, VirtualCamera
 from grasping.view_normals import view_normals
 
 __all__ = ["SceneCloud", "SceneCloudConfig", "cached_scene_cloud", "cloud_from_views", "consistent_points",
@@ -80,12 +81,13 @@ class SceneCloudConfig:
     total_pixels: int = 1_000_000
     """...and to at most this many pixels over all views together (rays are what a NeRF render costs: about
     8 minutes for 1M rays of the 600-step CPU model on 2 cores; lower ``max_views`` on a CPU)."""
-    max_depth_spread: float = 0.02
-    """Metres: a ray whose 25-75 % weight quantiles lie farther apart has no single depth (NeRF scenes): twice
-    ``consistency_tolerance``, so a kept median depth is within the tolerance of the middle half of its weight."""
+    max_depth_spread: float = MAX_DEPTH_SPREAD
+    """Metres: a ray whose 25-75 % weight quantiles lie farther apart has no single depth (NeRF scenes; see
+    :data:`grasping.scene.MAX_DEPTH_SPREAD`): twice ``consistency_tolerance``, so a kept median depth is within the
+    tolerance of the middle half of its weight."""
     max_view_angle_deg: float = 80.0
     """Pixels whose depth-gradient normal is farther than this from facing the camera are dropped."""
-    consistency_tolerance: float = 0.01
+    consistency_tolerance: float = MAX_DEPTH_SPREAD / 2
     """Metres: a point confirms (or is seen through by) another view when it lies within this of (or this
     far in front of) that view's depth."""
     min_confirming_views: int = 1

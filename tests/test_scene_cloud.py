@@ -189,3 +189,39 @@ def test_unwritable_cache_folder_only_costs_a_rebuild(tmp_path: Path):
     scene = BoxOnTable(cloud_cache_path=tmp_path / "missing-folder" / "scene_cloud.npz", cloud_source_path=source)
     cloud, loaded = cached_scene_cloud(scene)
     assert not loaded and len(cloud) > 0 and not scene.cloud_cache_path.exists()
+
+
+@dataclass
+class HazyBoxOnTable(BoxOnTable):
+    """The box scene as a briefly trained NeRF renders it: every pixel within 2 cm of the box's sides (seen from
+    above the table) has its weight spread over 1.5 cm and its median depth 2 cm short of the surface (the haze
+    a NeRF leaves around an object's base); elsewhere the weight is concentrated (2 mm)."""
+
+    def render(self, camera: VirtualCamera, phrases=(), with_dino: bool = True) -> SceneView:
+        view = super().render(camera, phrases, with_dino)
+        p = view.points
+        beside = view.valid & np.all(np.abs(p[..., :2]) < BOX_HI[:2] + 0.02, axis=-1) \
+            & np.any(np.abs(p[..., :2]) > BOX_HI[:2], axis=-1) & (p[..., 2] < 0.06)
+        ray = p - camera.position
+        short = np.where(beside[..., None], ray * (1 - 0.02 / np.maximum(np.linalg.norm(ray, axis=-1, keepdims=True), 1e-9)), ray)
+        depth = np.where(beside, view.depth * (1 - 0.02 / np.maximum(np.linalg.norm(ray, axis=-1), 1e-9)), view.depth)
+        dino = np.zeros(view.valid.shape + (4,), np.float32) if with_dino else None
+        return replace(view, points=camera.position + short, depth=depth, dino=dino,
+                       depth_spread=np.where(beside, 0.015, 0.002))
+
+
+def test_pixels_without_a_single_depth_give_no_point_in_either_cloud():
+    from grasping.object_extraction import ObjectExtractionConfig, object_centric_cloud
+
+    scene = HazyBoxOnTable()
+    hazy = [v for v in render_cloud_views(scene)]
+    assert sum(int((v.depth_spread > 0.01).sum()) for v in hazy) > 100
+    plain = replace(SceneCloudConfig().cleanup, sor_k=0, radius_min_neighbors=0, voxel_size=0)
+    loose = cloud_from_views(scene, hazy, SceneCloudConfig(max_depth_spread=0.02, min_confirming_views=0, cleanup=plain))
+    cloud = cloud_from_views(scene, hazy, SceneCloudConfig(min_confirming_views=0, cleanup=plain))
+    assert (_surface_distance(loose.points) > 0.01).sum() > 100  # the haze, when the spread rule is loosened
+    assert (_surface_distance(cloud.points) > 0.005).sum() == 0
+    assert len(cloud) > 0.5 * len(loose)
+    points, _, _, _ = object_centric_cloud(scene, np.array([0.0, 0.0, 0.06]), ObjectExtractionConfig(voxel_size=0.0))
+    assert len(points) > 100
+    assert (_surface_distance(points) > 0.005).sum() == 0
