@@ -563,3 +563,42 @@ def test_hemisphere_views_look_at_the_centre_and_merge():
                                   elevations=(20.0, 50.0))
     assert len(planner.seen) == 8
     assert len(merged) == 1 + 8 and np.all(np.diff(merged[:, 0]) <= 0)
+
+
+def test_a_cylinder_seen_only_from_above_with_smoothed_normals_is_pinched_across():
+    """A NeRF's view of a 2.8 cm handle lying on the table: the upper half only (the lower one faces the table, no
+    training view sees it), and normals smoothed towards up (45 deg off at the equator). No point normal lies in the
+    friction cone of a horizontal pinch; the pads still close on the cylinder's support points, which the face-contact
+    rule recognises from the cross-section alone."""
+    p, n = lying_cylinder_cloud((0.0, 0.0, 0.014), 0.014, 0.12)
+    seen = p[:, 2] >= 0.014 - 0.002
+    p, n = p[seen], n[seen]
+    smooth = n + np.array([0.0, 0.0, 1.0])
+    smooth /= np.linalg.norm(smooth, axis=1, keepdims=True)
+    cfg = AntipodalConfig()
+    assert np.all(np.abs(smooth[:, 1]) < math.cos(math.atan(cfg.friction_coef)))  # every normal outside the cone
+    pts, nrm, lab = scene((p, smooth))
+    res = cfg.setup().propose_detailed(pts, nrm, lab == 1)
+    assert_clear_of_the_cloud(res.grasps, pts)
+    y = rotations(res.grasps)[:, :, 1]
+    across = np.abs(y[:, 1]) > 0.99  # closing along world y: across the cylinder, horizontally
+    assert across.sum() >= 5
+    w = res.grasps[across, 1] - cfg.width_margin
+    assert np.all(np.abs(w - 0.028) <= 0.004)
+
+
+def test_a_pad_edge_on_a_steep_flank_still_slips():
+    """A ridge (triangular prism, 45 deg flanks, widest on the table): a horizontal pinch across it would touch the
+    flanks with the pads' edges only, normals 45 deg from the push (outside the 35 deg cone): no such grasp."""
+    half, height, spacing = 0.03, 0.03, 0.002
+    xs = np.arange(-0.06, 0.06 + 1e-9, spacing)
+    s = np.arange(0.0, height + 1e-9, spacing)
+    X, S = np.meshgrid(xs, s, indexing="ij")
+    pts, nrm = [], []
+    for sign in (1.0, -1.0):
+        pts.append(np.stack([X.ravel(), sign * (half - S.ravel() * half / height), S.ravel()], axis=1))
+        nrm.append(np.tile([0.0, sign / math.sqrt(2), 1 / math.sqrt(2)], (X.size, 1)))
+    pts, nrm, lab = scene((np.concatenate(pts), np.concatenate(nrm)))
+    res = AntipodalConfig().setup().propose_detailed(pts, nrm, lab == 1)
+    y = rotations(res.grasps)[:, :, 1] if len(res.grasps) else np.zeros((0, 3))
+    assert not np.any(np.abs(y[:, 1]) > 0.99)

@@ -28,9 +28,10 @@ a proposal is clear for the motion planner and the simulated fingers too.
    cloud's own table noise (``table_noise_factor`` x the robust spread of the points near the plane), so a
    NeRF's rough table does not block every pinch. The deepest clear depth is kept per orientation, and the
    deepest of the shallower ones whose run is narrower by ``tip_width_step`` (a tip beyond a wider part).
-5. **Friction and confidence.** A contact's normal is the mean normal of the points at its end of the run
-   (``contact_patch``): both must lie within the friction cone (``friction_coef``) about the pads' push, which
-   also rejects single walls and corners. A run thinner than ``thin_width`` (a wire, a stick) has no usable
+5. **Friction and confidence.** Where the run's end reaches inside the pad's area (a convex point or edge of the
+   object against the flat pad) the pad pushes along its own normal; where it touches only the pad's edge, the
+   contact's normal is the mean normal of the points at that end of the run (``contact_patch``): both contacts must
+   lie within the friction cone (``friction_coef``) about the pads' push, which rejects wedges and single walls. A run thinner than ``thin_width`` (a wire, a stick) has no usable
    normals; it counts as antipodal when the closing axis crosses the part's major axis within the cone. Confidence in [0, 1]: ``alignment`` (the worse contact's cosine; 1 =
    the pads press straight on) and ``contact`` (share of the pad's length the run covers), weighted by
    ``confidence_weights``. At most ``max_per_seed`` grasps per seed are kept
@@ -102,8 +103,9 @@ class AntipodalConfig:
     contact_patch: float = 0.003
     """Points this close to a contact's end of the run are its patch (for the alignment)."""
     friction_coef: float = 0.7
-    """Pad-on-object friction assumed: a contact normal more than atan of this from the pad's push slips (a
-    wedge, a corner), and a run whose two ends face the same way (one wall) is no grasp at all."""
+    """Pad-on-object friction assumed: where a pad's edge touches a sloped surface, a contact normal more than atan of
+    this from the pad's push slips (a wedge, a cone's flank); a run whose two ends face the same way there (one wall
+    seen edge-on) is no grasp at all."""
     contact_tolerance: float = 0.002
     """A point outside the run but no further than this beyond a contact does not block the pad."""
     collision_margin: Optional[float] = None
@@ -337,7 +339,8 @@ class AntipodalProposer:
         inrun = ok[d_i, o_r] & (bins[r_i] >= lo_bin[d_i, o_r]) & (bins[r_i] <= hi_bin[d_i, o_r])
         key = d_i[inrun] * O + o_r[inrun]
         rr = r_i[inrun]
-        align = self._alignment(key, b_s[rr], scene.normals, run_pts[n_i[rr]], ys[o_i[rr]], b_lo.ravel(), b_hi.ravel(), D * O)
+        align = self._alignment(key, b_s[rr], a_s[rr], C[o_i[rr], n_i[rr]], np.repeat(depths, O), scene.normals,
+                                run_pts[n_i[rr]], ys[o_i[rr]], b_lo.ravel(), b_hi.ravel(), D * O)
         across = np.sqrt(np.clip(1.0 - (ys @ major) ** 2, 0.0, 1.0))  # (O,): 1 = closing at right angles to the part
         align = np.where((w_c < cfg.thin_width).ravel(), np.broadcast_to(across[None], (D, O)).ravel(), align)
         ok &= align.reshape(D, O) >= math.cos(math.atan(cfg.friction_coef))
@@ -454,24 +457,38 @@ class AntipodalProposer:
         span = np.minimum(a_hi, depth) - np.maximum(a_lo, depth - pad)
         return np.clip(np.where(np.isfinite(span), span, 0.0) / pad, 0.0, 1.0)
 
-    def _alignment(self, key, b, normals, idx, y, b_lo, b_hi, n) -> np.ndarray:
-        """Per key, the worse side's cosine between its contact normal (the mean normal of the points at that end
-        of the run: robust to noise, and a curved surface's mean points at its extreme) and the pad's pushing
-        direction (0.5 everywhere when the cloud has no normals)."""
-        if normals is None:
-            return np.full(n, 0.5)
+    def _alignment(self, key, b, a, c, key_depth, normals, idx, y, b_lo, b_hi, n) -> np.ndarray:
+        """Per key (depth, orientation), the worse side's cosine between its contact normal and the pad's push.
+
+        A flat pad touching a convex point of the object (a support point, an edge) pushes along its own normal,
+        whatever the points' normals say: that is a *face contact* (cosine 1), recognised by the end's patch (the
+        run's points within ``contact_patch`` of that end) reaching inside the pad's area by more than
+        ``contact_patch / friction_coef`` on every side -- a surface sloping away from the pad faster than the
+        friction cone allows reaches the patch's depth only within that distance of the pad's edge. Otherwise the
+        pad's edge touches a sloped surface, whose normal is the mean normal of the patch (robust to noise; 0.5
+        when the cloud has no normals). The face test needs no normals, which is what a NeRF's cloud gets wrong:
+        smoothed over a cylinder's equator, missing on a box's walls seen edge-on."""
+        cfg, g = self.config, self.config.gripper
         width = b_hi[key] - b_lo[key]
-        patch = np.minimum(self.config.contact_patch, 0.25 * width)
-        nrm = normals[idx]
+        patch = np.minimum(cfg.contact_patch, 0.25 * width)
+        inset = patch / cfg.friction_coef
+        dep = key_depth[key]
+        inside_pad = (a >= dep - g.pad_length + inset) & (a <= dep - inset) & (c <= g.finger_width / 2 - inset)
+        nrm = None if normals is None else normals[idx]
         out = np.ones(n)
         for side, sign in ((b <= b_lo[key] + patch, -1.0), (b >= b_hi[key] - patch, 1.0)):
+            face = np.zeros(n, dtype=bool)
+            face[key[side & inside_pad]] = True
+            if nrm is None:
+                out = np.minimum(out, np.where(face, 1.0, 0.5))
+                continue
             k = key[side]
             mean = np.stack([np.bincount(k, weights=nrm[side, j], minlength=n) for j in range(3)], axis=1)
             push = np.zeros((n, 3))
             push[k] = sign * y[side]  # every point of a key has the same closing axis
             length = np.linalg.norm(mean, axis=1)
             cos = np.where(length > 1e-9, np.einsum("ij,ij->i", mean, push) / np.maximum(length, 1e-12), 0.0)
-            out = np.minimum(out, cos)
+            out = np.minimum(out, np.where(face, 1.0, cos))
         return np.clip(out, 0.0, 1.0)
 
 
