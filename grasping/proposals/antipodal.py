@@ -32,8 +32,8 @@ a proposal is clear for the motion planner and the simulated fingers too.
    object against the flat pad) the pad pushes along its own normal; where it touches only the pad's edge, the
    contact's normal is the mean normal of the points at that end of the run (``contact_patch``): both contacts must
    lie within the friction cone (``friction_coef``) about the pads' push, which rejects wedges and single walls. A run thinner than ``thin_width`` (a wire, a stick) has no usable
-   normals; it counts as antipodal when the closing axis crosses the part's major axis within the cone. Confidence in [0, 1]: ``alignment`` (the worse contact's cosine; 1 =
-   the pads press straight on) and ``contact`` (share of the pad's length the run covers), weighted by
+   normals; it counts as antipodal when the closing axis crosses the part's major axis within the cone. Confidence in [0, 1]: ``alignment`` (the worse contact's cosine from the
+   points' normals, face contacts included; 1 = the pads press straight on) and ``contact`` (share of the pad's length the run covers), weighted by
    ``confidence_weights``. At most ``max_per_seed`` grasps per seed are kept
    (best first), then near-duplicates merge (:mod:`grasping.proposals.nms`).
 
@@ -339,11 +339,13 @@ class AntipodalProposer:
         inrun = ok[d_i, o_r] & (bins[r_i] >= lo_bin[d_i, o_r]) & (bins[r_i] <= hi_bin[d_i, o_r])
         key = d_i[inrun] * O + o_r[inrun]
         rr = r_i[inrun]
-        align = self._alignment(key, b_s[rr], a_s[rr], C[o_i[rr], n_i[rr]], np.repeat(depths, O), scene.normals,
-                                run_pts[n_i[rr]], ys[o_i[rr]], b_lo.ravel(), b_hi.ravel(), D * O)
+        holds, align = self._alignment(key, b_s[rr], a_s[rr], C[o_i[rr], n_i[rr]], np.repeat(depths, O), scene.normals,
+                                       run_pts[n_i[rr]], ys[o_i[rr]], b_lo.ravel(), b_hi.ravel(), D * O)
         across = np.sqrt(np.clip(1.0 - (ys @ major) ** 2, 0.0, 1.0))  # (O,): 1 = closing at right angles to the part
-        align = np.where((w_c < cfg.thin_width).ravel(), np.broadcast_to(across[None], (D, O)).ravel(), align)
-        ok &= align.reshape(D, O) >= math.cos(math.atan(cfg.friction_coef))
+        thin = (w_c < cfg.thin_width).ravel()
+        align = np.where(thin, np.broadcast_to(across[None], (D, O)).ravel(), align)
+        holds = np.where(thin, align, holds)
+        ok &= holds.reshape(D, O) >= math.cos(math.atan(cfg.friction_coef))
         width = w_c + cfg.width_margin
         shift = 0.5 * (b_lo + b_hi)
         half_o = g.openings(width) / 2
@@ -457,8 +459,10 @@ class AntipodalProposer:
         span = np.minimum(a_hi, depth) - np.maximum(a_lo, depth - pad)
         return np.clip(np.where(np.isfinite(span), span, 0.0) / pad, 0.0, 1.0)
 
-    def _alignment(self, key, b, a, c, key_depth, normals, idx, y, b_lo, b_hi, n) -> np.ndarray:
-        """Per key (depth, orientation), the worse side's cosine between its contact normal and the pad's push.
+    def _alignment(self, key, b, a, c, key_depth, normals, idx, y, b_lo, b_hi, n) -> Tuple[np.ndarray, np.ndarray]:
+        """Per key (depth, orientation), the worse side's cosine between its contact normal and the pad's push: for
+        the friction test (face contacts count 1), and from the points' normals alone (the confidence's alignment,
+        so that the grasps the normals already accepted keep their order).
 
         A flat pad touching a convex point of the object (a support point, an edge) pushes along its own normal,
         whatever the points' normals say: that is a *face contact* (cosine 1), recognised by the end's patch (the
@@ -475,12 +479,13 @@ class AntipodalProposer:
         dep = key_depth[key]
         inside_pad = (a >= dep - g.pad_length + inset) & (a <= dep - inset) & (c <= g.finger_width / 2 - inset)
         nrm = None if normals is None else normals[idx]
-        out = np.ones(n)
+        holds, out = np.ones(n), np.ones(n)
         for side, sign in ((b <= b_lo[key] + patch, -1.0), (b >= b_hi[key] - patch, 1.0)):
             face = np.zeros(n, dtype=bool)
             face[key[side & inside_pad]] = True
             if nrm is None:
-                out = np.minimum(out, np.where(face, 1.0, 0.5))
+                holds = np.minimum(holds, np.where(face, 1.0, 0.5))
+                out = np.minimum(out, 0.5)
                 continue
             k = key[side]
             mean = np.stack([np.bincount(k, weights=nrm[side, j], minlength=n) for j in range(3)], axis=1)
@@ -488,8 +493,9 @@ class AntipodalProposer:
             push[k] = sign * y[side]  # every point of a key has the same closing axis
             length = np.linalg.norm(mean, axis=1)
             cos = np.where(length > 1e-9, np.einsum("ij,ij->i", mean, push) / np.maximum(length, 1e-12), 0.0)
-            out = np.minimum(out, np.where(face, 1.0, cos))
-        return np.clip(out, 0.0, 1.0)
+            holds = np.minimum(holds, np.where(face, 1.0, cos))
+            out = np.minimum(out, cos)
+        return np.clip(holds, 0.0, 1.0), np.clip(out, 0.0, 1.0)
 
 
 class _Obstacles:
