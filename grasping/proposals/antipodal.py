@@ -31,7 +31,9 @@ a proposal is clear for the motion planner and the simulated fingers too.
 5. **Friction and confidence.** Where the run's end reaches inside the pad's area (a convex point or edge of the
    object against the flat pad) the pad pushes along its own normal; where it touches only the pad's edge, the
    contact's normal is the mean normal of the points at that end of the run (``contact_patch``): both contacts must
-   lie within the friction cone (``friction_coef``) about the pads' push, which rejects wedges and single walls. A run thinner than ``thin_width`` (a wire, a stick) has no usable
+   lie within the friction cone (``friction_coef``) about the pads' push, which rejects wedges and single walls.
+   An orientation whose points' normals pass at some clear depth keeps to those depths (an exact cloud's choice is
+   the normals'); face contacts give a grasp to orientations the normals reject at every depth (a NeRF's cloud). A run thinner than ``thin_width`` (a wire, a stick) has no usable
    normals; it counts as antipodal when the closing axis crosses the part's major axis within the cone. Confidence in [0, 1]: ``alignment`` (the worse contact's cosine from the
    points' normals, face contacts included; 1 = the pads press straight on) and ``contact`` (share of the pad's length the run covers), weighted by
    ``confidence_weights``. At most ``max_per_seed`` grasps per seed are kept
@@ -345,7 +347,9 @@ class AntipodalProposer:
         thin = (w_c < cfg.thin_width).ravel()
         align = np.where(thin, np.broadcast_to(across[None], (D, O)).ravel(), align)
         holds = np.where(thin, align, holds)
-        ok &= holds.reshape(D, O) >= math.cos(math.atan(cfg.friction_coef))
+        cone = math.cos(math.atan(cfg.friction_coef))
+        by_normals = align.reshape(D, O) >= cone
+        ok &= holds.reshape(D, O) >= cone
         width = w_c + cfg.width_margin
         shift = 0.5 * (b_lo + b_hi)
         half_o = g.openings(width) / 2
@@ -376,6 +380,9 @@ class AntipodalProposer:
         if len(far):
             ok &= ~self._blocked(ok, p0, xs, ys, zs, scene.coarse[far], shift, half_o, w_c, depths, scene.coarse_margin,
                                  fingers=False)
+        # An orientation that the points' normals accept at some clear depth keeps to those depths (exact clouds: the
+        # normals' choice); face contacts give a grasp to the orientations the normals reject at every depth (a NeRF's).
+        ok = np.where((ok & by_normals).any(axis=0)[None], ok & by_normals, ok)
         chosen = np.where(ok.any(axis=0), np.argmax(ok, axis=0), -1)  # depths are deepest first
         o_ok = np.flatnonzero(chosen >= 0)
         if len(o_ok) == 0:
