@@ -20,7 +20,7 @@ import tyro
 from rich.console import Console
 from rich.markup import escape
 
-from robot.capture.camera import CameraIntrinsics
+from robot.hardware.camera import CameraIntrinsics
 from robot.capture.dataset_writer import DatasetExistsError, OutputFolderError
 from robot.files import os_error_sentence
 from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with

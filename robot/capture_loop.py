@@ -31,7 +31,7 @@ from jaxtyping import Float, UInt8
 from rich.console import Console
 
 from robot.capture.blur import BlurFilterConfig, BlurReport
-from robot.capture.camera import CameraIntrinsics
+from robot.hardware.camera import CameraIntrinsics
 from robot.capture.dataset_writer import NerfstudioDatasetWriter
 from robot.capture.trajectory import HemisphereTrajectoryConfig
 from robot.hardware.grasp_row import GraspRow

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from robot.capture.camera import CameraIntrinsics
+from robot.hardware.camera import CameraIntrinsics
 from robot.capture.trajectory import HemisphereTrajectoryConfig
 from robot.hardware.transforms import opencv_to_opengl
 from robot.capture_loop import CaptureLoopConfig, load_hand_eye, nominal_hand_eye, plan_capture_configurations

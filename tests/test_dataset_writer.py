@@ -7,7 +7,7 @@ import pytest
 import torch
 from PIL import Image
 
-from robot.capture.camera import CameraIntrinsics
+from robot.hardware.camera import CameraIntrinsics
 from robot.capture.dataset_writer import DatasetExistsError, NerfstudioDatasetWriter
 from robot.capture.trajectory import HemisphereTrajectoryConfig
 

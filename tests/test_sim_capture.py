@@ -12,7 +12,7 @@ import open3d as o3d
 import pytest
 from PIL import Image
 
-from robot.capture.camera import CameraIntrinsics
+from robot.hardware.camera import CameraIntrinsics
 from robot.hardware.transforms import opengl_to_opencv
 from robot.sim.capture import SimCaptureConfig, run_sim_capture
 from robot.sim.primitives import TriangleMesh

@@ -143,7 +143,7 @@ def test_rich_markup_does_not_eat_brackets_in_an_error(tmp_path: Path, capsys):
 
 def test_json_and_npy_errors_name_the_file(tmp_path: Path):
     from robot.hardware.grasp_row import load_grasps
-    from robot.capture.camera import CameraIntrinsics
+    from robot.hardware.camera import CameraIntrinsics
     from robot.capture_loop import load_hand_eye
     from robot.execute_cli import load_points
 

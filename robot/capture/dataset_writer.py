@@ -26,7 +26,7 @@ import numpy as np
 from jaxtyping import Float, UInt8
 from PIL import Image
 
-from robot.capture.camera import CameraIntrinsics
+from robot.hardware.camera import CameraIntrinsics
 from robot.hardware.transforms import opencv_to_opengl
 from robot.files import os_error_sentence
 

@@ -27,7 +27,7 @@ from PIL import Image
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from robot.capture.blur import BlurFilterConfig, BlurReport
-from robot.capture.camera import CameraIntrinsics
+from robot.hardware.camera import CameraIntrinsics
 from robot.capture.dataset_writer import NerfstudioDatasetWriter, frame_name
 from robot.capture.trajectory import HemisphereTrajectoryConfig
 from robot.hardware.transforms import look_at_opencv

@@ -19,7 +19,7 @@ import numpy as np
 import open3d as o3d
 from jaxtyping import Float, UInt8, UInt16
 
-from robot.capture.camera import CameraIntrinsics
+from robot.hardware.camera import CameraIntrinsics
 from robot.sim.primitives import Primitive, TriangleMesh, pose_from
 from robot.sim.scene import Scene
 

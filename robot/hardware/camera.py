@@ -1,4 +1,9 @@
-"""Pinhole camera intrinsics with OpenCV distortion, as nerfstudio's ``transforms.json`` stores them."""
+"""Pinhole camera intrinsics with OpenCV distortion, as nerfstudio's ``transforms.json`` stores them: the one
+camera model.
+
+Hardware description (pure numpy), so the capture (real and simulated) and the grasping stage share it: a
+grasping-stage :class:`~grasping.scene.VirtualCamera` is a pose plus these intrinsics, and every world-to-pixel
+projection goes through :meth:`CameraIntrinsics.project`."""
 
 from __future__ import annotations
 
