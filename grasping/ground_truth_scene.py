@@ -44,6 +44,7 @@ from lerftogo_method.features.oracle import (ROLE_BACKGROUND, ROLE_OBJECT, ROLE_
                                              OracleClipExtractor, OracleDinoConfig, OracleDinoExtractor,
                                              SceneLabels, scene_labels)
 from lerftogo_method.relevancy import CANONICAL_NEGATIVES, relevancy
+from robot.hardware.camera import CameraIntrinsics
 from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
 from robot.hardware.transforms import opengl_to_opencv
 
@@ -181,11 +182,12 @@ class GroundTruthScene:
     # -- geometry -----------------------------------------------------------------------------
     def training_cameras(self) -> List[VirtualCamera]:
         t = json.loads((self.capture_dir / "transforms.json").read_text())
+        shared = {k: v for k, v in t.items() if k != "frames"}
         cams = []
         for f in t["frames"]:
             c2w = opengl_to_opencv(np.asarray(f["transform_matrix"], dtype=np.float64))
-            cams.append(VirtualCamera(c2w, int(f.get("w", t["w"])), int(f.get("h", t["h"])), float(f.get("fl_x", t["fl_x"])),
-                                      float(f.get("fl_y", t["fl_y"])), float(f.get("cx", t["cx"])), float(f.get("cy", t["cy"]))))
+            # a frame's own intrinsics override the shared ones, as nerfstudio's parser reads them
+            cams.append(VirtualCamera(c2w, CameraIntrinsics.from_transforms_dict({**shared, **f})))
         return cams
 
     def workspace(self) -> Tuple[np.ndarray, np.ndarray]:

@@ -26,6 +26,7 @@ import torch
 from jaxtyping import Bool, Float
 
 from grasping.scene import PointRelevancy, SceneView, VirtualCamera
+from robot.hardware.camera import CameraIntrinsics
 from robot.hardware.transforms import opencv_to_opengl, opengl_to_opencv
 from grasping.scene_cloud import CACHE_FILE as CLOUD_CACHE_FILE
 from grasping.scene_cloud import write_npz_atomic
@@ -110,8 +111,8 @@ class NerfScene:
             rot = opengl_to_opencv(self._R.T @ c2w_ns[:3, :3])
             c2w = np.eye(4)
             c2w[:3, :3], c2w[:3, 3] = rot, self.nerf_to_world(c2w_ns[None, :3, 3])[0]
-            out.append(VirtualCamera(c2w, int(cams.width[i]), int(cams.height[i]), float(cams.fx[i]), float(cams.fy[i]),
-                                     float(cams.cx[i]), float(cams.cy[i])))
+            out.append(VirtualCamera(c2w, CameraIntrinsics(int(cams.width[i]), int(cams.height[i]), float(cams.fx[i]),
+                                                           float(cams.fy[i]), float(cams.cx[i]), float(cams.cy[i]))))
         return out
 
     def workspace(self) -> Tuple[np.ndarray, np.ndarray]:

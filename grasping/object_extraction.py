@@ -34,6 +34,7 @@ from scipy import ndimage
 
 from grasping.flood_fill import FloodFillConfig
 from grasping.foreground import ForegroundConfig, ForegroundProjection, foreground_mask
+from robot.hardware.camera import CameraIntrinsics
 from robot.hardware.transforms import look_at_opencv
 from grasping.point_cloud import voxel_downsample
 from grasping.scene import GraspScene, PointRelevancy, SceneView, VirtualCamera
@@ -131,7 +132,7 @@ def top_down_camera(scene: GraspScene, config: ObjectExtractionConfig) -> Virtua
     span = np.asarray(hi[:2], float) - np.asarray(lo[:2], float) + 2 * config.top_down_margin
     w, h = (int(math.ceil(v / config.top_down_pixel_size)) for v in span)
     f = config.top_down_height / config.top_down_pixel_size
-    return VirtualCamera(look_at_opencv(eye, centre, up=(0.0, 1.0, 0.0)), w, h, f, f, w / 2.0, h / 2.0)
+    return VirtualCamera(look_at_opencv(eye, centre, up=(0.0, 1.0, 0.0)), CameraIntrinsics(w, h, f, f, w / 2.0, h / 2.0))
 
 
 def orbit_cameras(seed: Float[np.ndarray, "3"], config: ObjectExtractionConfig) -> List[VirtualCamera]:

@@ -19,37 +19,65 @@ from typing import Dict, List, Optional, Protocol, Sequence, Tuple, runtime_chec
 import numpy as np
 from jaxtyping import Bool, Float
 
+from robot.hardware.camera import CameraIntrinsics
+
 __all__ = ["GraspScene", "PointRelevancy", "SceneView", "VirtualCamera", "relevancy_scale_search"]
 
 
 @dataclass(frozen=True)
 class VirtualCamera:
-    """A pinhole camera: ``c2w`` is camera-to-world in the OpenCV convention (x right, y down, z forward)."""
+    """A posed pinhole camera: ``c2w`` is camera-to-world in the OpenCV convention (x right, y down, z forward),
+    ``intrinsics`` the robot's one camera model (:class:`robot.hardware.camera.CameraIntrinsics`: pixel centres
+    at +0.5), so a capture's cameras and the grasping stage's virtual ones cannot drift apart."""
 
     c2w: Float[np.ndarray, "4 4"]
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    intrinsics: CameraIntrinsics
+
+    @property
+    def width(self) -> int:
+        return self.intrinsics.width
+
+    @property
+    def height(self) -> int:
+        return self.intrinsics.height
+
+    @property
+    def fx(self) -> float:
+        return self.intrinsics.fx
+
+    @property
+    def fy(self) -> float:
+        return self.intrinsics.fy
+
+    @property
+    def cx(self) -> float:
+        return self.intrinsics.cx
+
+    @property
+    def cy(self) -> float:
+        return self.intrinsics.cy
 
     @classmethod
     def from_fov(cls, c2w: np.ndarray, width: int, height: int, vertical_fov_deg: float) -> "VirtualCamera":
         f = 0.5 * height / math.tan(math.radians(vertical_fov_deg) / 2)
-        return cls(np.asarray(c2w, dtype=np.float64), int(width), int(height), f, f, width / 2.0, height / 2.0)
+        return cls(np.asarray(c2w, dtype=np.float64), CameraIntrinsics(int(width), int(height), f, f, width / 2.0, height / 2.0))
 
     def scaled(self, factor: float) -> "VirtualCamera":
-        """The same view at ``factor`` times the resolution."""
+        """The same view at ``factor`` times the resolution (each side rounded, at least one pixel)."""
         w, h = max(1, int(round(self.width * factor))), max(1, int(round(self.height * factor)))
-        sx, sy = w / self.width, h / self.height
-        return VirtualCamera(self.c2w, w, h, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
+        return VirtualCamera(self.c2w, self.intrinsics.resized(w, h))
 
     def pixel_directions(self) -> Float[np.ndarray, "H W 3"]:
         """World-frame ray directions through pixel centres, scaled so that their camera-z component is 1."""
-        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
-        d_cam = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], axis=-1)
-        return d_cam @ self.c2w[:3, :3].T
+        return self.intrinsics.pixel_rays_opencv() @ self.c2w[:3, :3].T
+
+    def project_world(self, points: Float[np.ndarray, "N 3"]) -> Tuple[Float[np.ndarray, "N 2"], Float[np.ndarray, "N"]]:
+        """Continuous pixel coordinates (pixel centres at +0.5) and camera z-depth of world points: the one
+        world-to-pixel projection. ``uv`` is meaningless where ``z <= 0`` (behind the camera; the caller masks)."""
+        local = (np.asarray(points, dtype=np.float64) - self.c2w[:3, 3]) @ self.c2w[:3, :3]  # world -> camera: R^T (p - t)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = self.intrinsics.project(local)
+        return uv, local[:, 2]
 
     @property
     def position(self) -> Float[np.ndarray, "3"]:
