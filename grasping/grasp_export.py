@@ -91,11 +91,10 @@ def _top_down_png(result: GraspQueryResult, path: Path) -> None:
     img = (np.clip(view.rgb, 0, 1) * 255).astype(np.uint8).copy()
     h, w = img.shape[:2]
     # object mask projected into the top-down view
-    cam = view.camera
-    rel = (ex.points - cam.position) @ cam.c2w[:3, :3]
-    ok = rel[:, 2] > 1e-6
-    u = np.round(cam.fx * rel[ok, 0] / rel[ok, 2] + cam.cx - 0.5).astype(int)
-    v = np.round(cam.fy * rel[ok, 1] / rel[ok, 2] + cam.cy - 0.5).astype(int)
+    uv, z = view.camera.project_world(ex.points)
+    ok = z > 1e-6
+    u = np.round(uv[ok, 0] - 0.5).astype(int)  # nearest pixel centre
+    v = np.round(uv[ok, 1] - 0.5).astype(int)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     img[v[inside], u[inside]] = (0.5 * img[v[inside], u[inside]] + 0.5 * np.array([255, 40, 40])).astype(np.uint8)
     edge = ex.foreground ^ np.pad(ex.foreground, 1, mode="edge")[1:-1, 2:]

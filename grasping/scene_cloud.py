@@ -116,13 +116,12 @@ def _view_angle_ok(view: SceneView, normals: np.ndarray, has: np.ndarray, max_an
 
 # -- across views ----------------------------------------------------------------------------------
 def _project(points: np.ndarray, cam: VirtualCamera) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(u, v) pixel indices and camera z of world points in ``cam`` (OpenCV)."""
-    r, t = cam.c2w[:3, :3], cam.c2w[:3, 3]
-    pc = (points - t) @ r  # world -> camera: R^T (p - t)
-    z = pc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.floor(cam.fx * pc[:, 0] / z + cam.cx).astype(np.int64, copy=False)
-        v = np.floor(cam.fy * pc[:, 1] / z + cam.cy).astype(np.int64, copy=False)
+    """(u, v) pixel indices (the pixel each point falls in: its continuous coordinate floored) and camera z of
+    world points in ``cam``; indices are garbage where ``z <= 0``, which the caller masks."""
+    uv, z = cam.project_world(points)
+    with np.errstate(invalid="ignore"):  # inf/nan behind the camera
+        u = np.floor(uv[:, 0]).astype(np.int64, copy=False)
+        v = np.floor(uv[:, 1]).astype(np.int64, copy=False)
     return u, v, z
 
 

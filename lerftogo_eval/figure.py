@@ -51,11 +51,8 @@ class FigureConfig:
 
 
 def _project(camera: VirtualCamera, points: Float[np.ndarray, "N 3"]) -> Tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates (N, 2) and whether each point is in front of the camera."""
-    local = (np.asarray(points, float) - camera.c2w[:3, 3]) @ camera.c2w[:3, :3]
-    z = local[:, 2]
-    safe = np.where(z > 1e-6, z, 1e-6)
-    uv = np.stack([camera.fx * local[:, 0] / safe + camera.cx, camera.fy * local[:, 1] / safe + camera.cy], axis=1)
+    """Pixel coordinates (N, 2) and whether each point is in front of the camera (only those are drawn)."""
+    uv, z = camera.project_world(points)
     return uv, z > 1e-6
 
 

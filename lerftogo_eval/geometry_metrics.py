@@ -15,6 +15,7 @@ import torch
 from PIL import Image
 
 from lerftogo_method.dataparser import SCENE_UNITS_PER_METRE
+from robot.hardware.camera import CameraIntrinsics
 
 
 @dataclass
@@ -29,12 +30,10 @@ class GeometryMetrics:
 
 
 def _ray_norms(camera) -> np.ndarray:
-    h, w = int(camera.height), int(camera.width)
-    fx, fy, cx, cy = (float(v) for v in (camera.fx, camera.fy, camera.cx, camera.cy))
-    u = (np.arange(w) + 0.5 - cx) / fx
-    v = (np.arange(h) + 0.5 - cy) / fy
-    uu, vv = np.meshgrid(u, v)
-    return np.sqrt(uu**2 + vv**2 + 1.0)
+    """Length of each pixel's unit-z ray in a nerfstudio camera (z-depth -> distance along the ray), pinhole."""
+    rays = CameraIntrinsics(int(camera.width), int(camera.height),
+                            *(float(v) for v in (camera.fx, camera.fy, camera.cx, camera.cy))).pixel_rays_opencv()
+    return np.sqrt(rays[..., 0] ** 2 + rays[..., 1] ** 2 + 1.0)
 
 
 @torch.no_grad()
