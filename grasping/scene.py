@@ -164,14 +164,17 @@ class GraspScene(Protocol):
 
 def relevancy_scale_search(per_scale: Float[np.ndarray, "N S"], scales: Sequence[float],
                            mask: Optional[Bool[np.ndarray, "N"]] = None) -> PointRelevancy:
-    """Keep the scale whose maximum relevancy over ``mask`` (or all) is highest (LERF's scale search)."""
-    r = np.asarray(per_scale, dtype=np.float64)
+    """Keep the scale whose maximum relevancy over ``mask`` (or all) is highest: LERF's scale search
+    (:func:`lerftogo_method.relevancy.search_over_scales`, the one implementation) on a per-scale table, in float64."""
+    import torch  # here, not at the top: the scene interface is imported by torch-free tools
+
+    from lerftogo_method.relevancy import search_over_scales
+
+    r = np.ascontiguousarray(per_scale, dtype=np.float64)
     if r.ndim != 2 or r.shape[1] != len(scales) or len(scales) == 0:
         raise ValueError(f"per-scale relevancy of shape {r.shape} does not match {len(scales)} scales")
-    considered = r if mask is None else r[np.asarray(mask, dtype=bool)]
-    if len(considered) == 0:
-        raise ValueError("the mask selects no points")
-    act = considered.max(axis=0)
-    best = int(np.argmax(act))
-    return PointRelevancy(relevancy=r[:, best].copy(), scale=float(scales[best]), activation=float(act[best]),
-                          per_scale_activation=act)
+    table = torch.from_numpy(r)
+    keep = None if mask is None else torch.from_numpy(np.ascontiguousarray(mask, dtype=bool))
+    found = search_over_scales(lambda i: table[:, i], scales, keep)
+    return PointRelevancy(relevancy=found.relevancy.numpy().copy(), scale=found.scale, activation=found.activation,
+                          per_scale_activation=found.per_scale_activation.numpy())

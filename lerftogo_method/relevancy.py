@@ -54,6 +54,33 @@ class ScaleSearchResult:
     per_scale_activation: Tensor
 
 
+def search_over_scales(
+    relevancy_at: Callable[[int], Float[Tensor, "*bs"]],
+    scales: Sequence[float],
+    mask: Optional[Bool[Tensor, "*bs"]] = None,
+) -> ScaleSearchResult:
+    """The scale search itself, written once: ``relevancy_at(i)`` is the relevancy at ``scales[i]`` (computed on
+    demand, so only the best scale's is kept); the scale whose maximum over ``mask`` (or all) is highest wins,
+    the first one on a tie. :func:`scale_search` runs it on embeddings, the grasping stage on its per-scale
+    relevancy tables."""
+    if len(scales) == 0:
+        raise ValueError("scale search needs at least one scale")
+    best: Optional[Tuple[float, float, Tensor]] = None
+    activations = []
+    for i, s in enumerate(scales):
+        rel = relevancy_at(i)
+        considered = rel if mask is None else rel[mask]
+        if considered.numel() == 0:
+            raise ValueError("the mask selects no points")
+        act = float(considered.max())
+        activations.append(act)
+        if best is None or act > best[1]:
+            best = (float(s), act, rel)
+    assert best is not None
+    return ScaleSearchResult(relevancy=best[2], scale=best[0], activation=best[1],
+                             per_scale_activation=torch.tensor(activations, dtype=best[2].dtype))
+
+
 def scale_search(
     embed_at_scale: Callable[[float], Float[Tensor, "*bs D"]],
     positive: Float[Tensor, "D"],
@@ -63,21 +90,8 @@ def scale_search(
     softmax_scale: float = LERF_SOFTMAX_SCALE,
 ) -> ScaleSearchResult:
     """Evaluate relevancy at each scale; keep the scale whose maximum over ``mask`` (or all) is highest."""
-    if len(scales) == 0:
-        raise ValueError("scale search needs at least one scale")
-    best: Optional[Tuple[float, float, Tensor]] = None
-    activations = []
-    for s in scales:
-        rel = relevancy(embed_at_scale(float(s)), positive, negatives, softmax_scale)
-        considered = rel if mask is None else rel[mask]
-        if considered.numel() == 0:
-            raise ValueError("the mask selects no points")
-        act = float(considered.max())
-        activations.append(act)
-        if best is None or act > best[1]:
-            best = (float(s), act, rel)
-    assert best is not None
-    return ScaleSearchResult(relevancy=best[2], scale=best[0], activation=best[1], per_scale_activation=torch.tensor(activations))
+    return search_over_scales(lambda i: relevancy(embed_at_scale(float(scales[i])), positive, negatives, softmax_scale),
+                              scales, mask)
 
 
 DEFAULT_MAX_SEARCH_POINTS = 4096

@@ -73,3 +73,32 @@ def test_subsampled_scale_search_agrees_with_the_exhaustive_search_at_a_fraction
     assert masked.activation == pytest.approx(float(masked.relevancy[:4000].max()))
     with pytest.raises(ValueError, match="no points"):
         subsampled_scale_search(rel_at, n, scales, mask=torch.zeros(n, dtype=torch.bool))
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_the_grasping_stages_table_search_and_the_embedding_search_agree(masked: bool):
+    """One scale search: grasping's numpy entry point on a per-scale table and the plugin's on embeddings give the
+    same scale, activation and relevancy, and the numpy argmax of the masked maxima the old one computed."""
+    import numpy as np
+
+    from grasping.scene import relevancy_scale_search
+
+    gen = torch.Generator().manual_seed(0)
+    scales = [0.02 * (k + 1) for k in range(7)]
+    embeds = {s: torch.randn(500, 16, generator=gen) for s in scales}
+    pos, negs = torch.randn(16, generator=gen), torch.randn(4, 16, generator=gen)
+    mask = (torch.rand(500, generator=gen) < 0.3) if masked else None
+    table = torch.stack([relevancy(embeds[s], pos, negs) for s in scales], dim=1).numpy()
+    np_mask = None if mask is None else mask.numpy()
+
+    from_embeddings = scale_search(lambda s: embeds[s], pos, negs, scales, mask=mask)
+    from_table = relevancy_scale_search(table, scales, mask=np_mask)
+
+    considered = table if np_mask is None else table[np_mask]
+    expected = int(np.argmax(considered.max(axis=0)))
+    assert from_table.scale == from_embeddings.scale == scales[expected]
+    assert from_table.activation == from_embeddings.activation == float(considered.max(axis=0)[expected])
+    assert np.array_equal(from_table.relevancy, from_embeddings.relevancy.numpy().astype(np.float64))
+    assert np.array_equal(from_table.relevancy, table[:, expected])
+    assert np.array_equal(from_table.per_scale_activation, from_embeddings.per_scale_activation.numpy().astype(np.float64))
+    assert from_table.relevancy.dtype == from_table.per_scale_activation.dtype == np.float64
