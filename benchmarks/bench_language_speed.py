@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import tempfile
 import time
@@ -35,6 +34,8 @@ from pathlib import Path
 from typing import Callable, Dict, List
 
 import torch
+
+from robot.files import write_atomic
 
 
 def _sync(device: str) -> None:
@@ -139,10 +140,7 @@ def _loaded_model_main(args) -> None:
 
 
 def _write_json(path: Path, results: Dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(results, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_atomic(path, (json.dumps(results, indent=2) + "\n").encode("utf-8"))
 
 
 def main() -> None:

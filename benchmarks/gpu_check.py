@@ -386,13 +386,13 @@ class Report:
                 "stages": self.stages}
 
     def write(self) -> None:
+        from robot.files import write_atomic  # stdlib only: safe before the carried wheels are checked
+
         self.output.mkdir(parents=True, exist_ok=True)
         data = self.to_dict()
         for name, text in (("gpu_check.json", json.dumps(data, indent=2, default=_json_default) + "\n"),
                            ("gpu_check.md", render_markdown(data))):
-            tmp = self.output / f".{name}.tmp"
-            tmp.write_text(text)
-            os.replace(tmp, self.output / name)
+            write_atomic(self.output / name, text.encode("utf-8"))
 
 
 def _json_default(obj: Any) -> Any:

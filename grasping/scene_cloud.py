@@ -45,8 +45,6 @@ import dataclasses
 import math
 import io
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, List, Optional, Tuple
@@ -58,6 +56,7 @@ from rich.console import Console
 from grasping.point_cloud import PointCloudConfig, crop_box, radius_outlier_removal, statistical_outlier_removal, voxel_downsample
 from grasping.scene import GraspScene, SceneView, VirtualCamera
 from grasping.view_normals import view_normals
+from robot.files import write_atomic
 
 __all__ = ["SceneCloud", "SceneCloudConfig", "cached_scene_cloud", "cloud_from_views", "consistent_points",
            "render_cloud_views", "scene_point_cloud"]
@@ -253,17 +252,11 @@ def _read(cache: Path, stamp: str) -> Optional[SceneCloud]:
 
 
 def write_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
-    """``np.savez`` to a temporary name beside ``path``, then renamed: a reader never sees half a file."""
+    """``np.savez`` through :func:`robot.files.write_atomic` (a reader never sees half a file), into an existing
+    folder only: a cache whose folder is gone is not kept, rather than a folder made for it."""
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, buf.getvalue(), make_parents=False)
 
 
 def _write(cache: Path, cloud: SceneCloud, stamp: str) -> None:

@@ -39,10 +39,14 @@ def check_writable(path: Union[str, Path]) -> None:
         raise ValueError(f"cannot write {path}: the folder {folder} is not writable ({err.strerror or err})") from None
 
 
-def write_atomic(path: Union[str, Path], data: Union[bytes, Callable[[Any], None]]) -> Path:
-    """Write ``data`` (bytes, or a function writing to a binary file object) to ``path`` through a temporary file."""
+def write_atomic(path: Union[str, Path], data: Union[bytes, Callable[[Any], None]], make_parents: bool = True) -> Path:
+    """Write ``data`` (bytes, or a function writing to a binary file object) to ``path`` through a temporary file.
+
+    ``make_parents=False`` writes only into a folder that exists (FileNotFoundError otherwise): for caches, whose
+    missing folder means there is nowhere to keep them, not one to create."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if make_parents:
+        path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:

@@ -57,6 +57,18 @@ def test_ply_writer_round_trips_through_open3d(tmp_path: Path):
     np.testing.assert_allclose(np.asarray(pc.normals)[:, 2], 1.0)
 
 
+def test_atomic_write_makes_missing_folders_only_when_asked(tmp_path: Path):
+    from robot.files import write_atomic
+
+    assert write_atomic(tmp_path / "a" / "b.bin", b"x").read_bytes() == b"x"
+    with pytest.raises(FileNotFoundError):
+        write_atomic(tmp_path / "missing" / "c.bin", b"x", make_parents=False)
+    assert not (tmp_path / "missing").exists()
+    write_atomic(tmp_path / "a" / "b.bin", lambda f: f.write(b"yz"), make_parents=False)
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["b.bin"]  # replaced, no temporary left
+    assert (tmp_path / "a" / "b.bin").read_bytes() == b"yz"
+
+
 def test_full_disk_is_one_sentence_and_leaves_nothing(tmp_path: Path):
     code = ("import sys; from pathlib import Path\n"
             f"sys.path.insert(0, {str(REPO / 'tests')!r})\n"
