@@ -8,6 +8,10 @@ queries and grasp ranking can run, be tested and be benchmarked without training
 Everything crossing this interface is in the **world frame, metres** (z up, origin at the table-top
 centre). A scene knows its own transform to whatever frame it computes in (nerfstudio's normalised
 frame for a NeRF) and converts at the boundary.
+
+A :class:`VirtualCamera` is a pose plus the robot's camera model (:mod:`robot.hardware.camera`); its
+:meth:`~VirtualCamera.project_world` is the one world-to-pixel projection of the grasping stage and the
+evaluation. :func:`relevancy_scale_search` is the plugin's scale search on a per-scale table.
 """
 
 from __future__ import annotations
