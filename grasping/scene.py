@@ -8,6 +8,10 @@ queries and grasp ranking can run, be tested and be benchmarked without training
 Everything crossing this interface is in the **world frame, metres** (z up, origin at the table-top
 centre). A scene knows its own transform to whatever frame it computes in (nerfstudio's normalised
 frame for a NeRF) and converts at the boundary.
+
+A :class:`VirtualCamera` is a pose plus the robot's camera model (:mod:`robot.hardware.camera`); its
+:meth:`~VirtualCamera.project_world` is the one world-to-pixel projection of the grasping stage and the
+evaluation. :func:`relevancy_scale_search` is the plugin's scale search on a per-scale table.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ from typing import Dict, List, Optional, Protocol, Sequence, Tuple, runtime_chec
 
 import numpy as np
 from jaxtyping import Bool, Float
+
+from robot.hardware.camera import CameraIntrinsics
 
 __all__ = ["GraspScene", "MAX_DEPTH_SPREAD", "PointRelevancy", "SceneView", "VirtualCamera", "relevancy_scale_search"]
 
@@ -34,32 +40,58 @@ fitted to a scene."""
 
 @dataclass(frozen=True)
 class VirtualCamera:
-    """A pinhole camera: ``c2w`` is camera-to-world in the OpenCV convention (x right, y down, z forward)."""
+    """A posed pinhole camera: ``c2w`` is camera-to-world in the OpenCV convention (x right, y down, z forward),
+    ``intrinsics`` the robot's one camera model (:class:`robot.hardware.camera.CameraIntrinsics`: pixel centres
+    at +0.5), so a capture's cameras and the grasping stage's virtual ones cannot drift apart."""
 
     c2w: Float[np.ndarray, "4 4"]
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    intrinsics: CameraIntrinsics
+
+    @property
+    def width(self) -> int:
+        return self.intrinsics.width
+
+    @property
+    def height(self) -> int:
+        return self.intrinsics.height
+
+    @property
+    def fx(self) -> float:
+        return self.intrinsics.fx
+
+    @property
+    def fy(self) -> float:
+        return self.intrinsics.fy
+
+    @property
+    def cx(self) -> float:
+        return self.intrinsics.cx
+
+    @property
+    def cy(self) -> float:
+        return self.intrinsics.cy
 
     @classmethod
     def from_fov(cls, c2w: np.ndarray, width: int, height: int, vertical_fov_deg: float) -> "VirtualCamera":
         f = 0.5 * height / math.tan(math.radians(vertical_fov_deg) / 2)
-        return cls(np.asarray(c2w, dtype=np.float64), int(width), int(height), f, f, width / 2.0, height / 2.0)
+        return cls(np.asarray(c2w, dtype=np.float64), CameraIntrinsics(int(width), int(height), f, f, width / 2.0, height / 2.0))
 
     def scaled(self, factor: float) -> "VirtualCamera":
-        """The same view at ``factor`` times the resolution."""
+        """The same view at ``factor`` times the resolution (each side rounded, at least one pixel)."""
         w, h = max(1, int(round(self.width * factor))), max(1, int(round(self.height * factor)))
-        sx, sy = w / self.width, h / self.height
-        return VirtualCamera(self.c2w, w, h, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
+        return VirtualCamera(self.c2w, self.intrinsics.resized(w, h))
 
     def pixel_directions(self) -> Float[np.ndarray, "H W 3"]:
         """World-frame ray directions through pixel centres, scaled so that their camera-z component is 1."""
-        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
-        d_cam = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], axis=-1)
-        return d_cam @ self.c2w[:3, :3].T
+        return self.intrinsics.pixel_rays_opencv() @ self.c2w[:3, :3].T
+
+    def project_world(self, points: Float[np.ndarray, "N 3"]) -> Tuple[Float[np.ndarray, "N 2"], Float[np.ndarray, "N"]]:
+        """Continuous pixel coordinates (pixel centres at +0.5) and camera z-depth of world points: the one
+        world-to-pixel projection. ``uv`` is meaningless where ``z <= 0`` (behind the camera; the caller masks)."""
+        local = (np.asarray(points, dtype=np.float64) - self.c2w[:3, 3]) @ self.c2w[:3, :3]  # world -> camera: R^T (p - t)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = self.intrinsics.project(local)
+        return uv, local[:, 2]
 
     @property
     def position(self) -> Float[np.ndarray, "3"]:
@@ -146,14 +178,17 @@ class GraspScene(Protocol):
 
 def relevancy_scale_search(per_scale: Float[np.ndarray, "N S"], scales: Sequence[float],
                            mask: Optional[Bool[np.ndarray, "N"]] = None) -> PointRelevancy:
-    """Keep the scale whose maximum relevancy over ``mask`` (or all) is highest (LERF's scale search)."""
-    r = np.asarray(per_scale, dtype=np.float64)
+    """Keep the scale whose maximum relevancy over ``mask`` (or all) is highest: LERF's scale search
+    (:func:`lerftogo_method.relevancy.search_over_scales`, the one implementation) on a per-scale table, in float64."""
+    import torch  # here, not at the top: the scene interface is imported by torch-free tools
+
+    from lerftogo_method.relevancy import search_over_scales
+
+    r = np.ascontiguousarray(per_scale, dtype=np.float64)
     if r.ndim != 2 or r.shape[1] != len(scales) or len(scales) == 0:
         raise ValueError(f"per-scale relevancy of shape {r.shape} does not match {len(scales)} scales")
-    considered = r if mask is None else r[np.asarray(mask, dtype=bool)]
-    if len(considered) == 0:
-        raise ValueError("the mask selects no points")
-    act = considered.max(axis=0)
-    best = int(np.argmax(act))
-    return PointRelevancy(relevancy=r[:, best].copy(), scale=float(scales[best]), activation=float(act[best]),
-                          per_scale_activation=act)
+    table = torch.from_numpy(r)
+    keep = None if mask is None else torch.from_numpy(np.ascontiguousarray(mask, dtype=bool))
+    found = search_over_scales(lambda i: table[:, i], scales, keep)
+    return PointRelevancy(relevancy=found.relevancy.numpy().copy(), scale=found.scale, activation=found.activation,
+                          per_scale_activation=found.per_scale_activation.numpy())

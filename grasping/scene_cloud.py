@@ -46,8 +46,6 @@ import dataclasses
 import math
 import io
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, List, Optional, Tuple
@@ -59,6 +57,7 @@ from rich.console import Console
 from grasping.point_cloud import PointCloudConfig, crop_box, radius_outlier_removal, statistical_outlier_removal, voxel_downsample
 from grasping.scene import MAX_DEPTH_SPREAD, GraspScene, SceneView, VirtualCamera
 from grasping.view_normals import view_normals
+from robot.files import write_atomic
 
 __all__ = ["SceneCloud", "SceneCloudConfig", "cached_scene_cloud", "cloud_from_views", "consistent_points",
            "render_cloud_views", "scene_point_cloud"]
@@ -118,13 +117,12 @@ def _view_angle_ok(view: SceneView, normals: np.ndarray, has: np.ndarray, max_an
 
 # -- across views ----------------------------------------------------------------------------------
 def _project(points: np.ndarray, cam: VirtualCamera) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(u, v) pixel indices and camera z of world points in ``cam`` (OpenCV)."""
-    r, t = cam.c2w[:3, :3], cam.c2w[:3, 3]
-    pc = (points - t) @ r  # world -> camera: R^T (p - t)
-    z = pc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.floor(cam.fx * pc[:, 0] / z + cam.cx).astype(np.int64, copy=False)
-        v = np.floor(cam.fy * pc[:, 1] / z + cam.cy).astype(np.int64, copy=False)
+    """(u, v) pixel indices (the pixel each point falls in: its continuous coordinate floored) and camera z of
+    world points in ``cam``; indices are garbage where ``z <= 0``, which the caller masks."""
+    uv, z = cam.project_world(points)
+    with np.errstate(invalid="ignore"):  # inf/nan behind the camera
+        u = np.floor(uv[:, 0]).astype(np.int64, copy=False)
+        v = np.floor(uv[:, 1]).astype(np.int64, copy=False)
     return u, v, z
 
 
@@ -256,17 +254,11 @@ def _read(cache: Path, stamp: str) -> Optional[SceneCloud]:
 
 
 def write_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
-    """``np.savez`` to a temporary name beside ``path``, then renamed: a reader never sees half a file."""
+    """``np.savez`` through :func:`robot.files.write_atomic` (a reader never sees half a file), into an existing
+    folder only: a cache whose folder is gone is not kept, rather than a folder made for it."""
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, buf.getvalue(), make_parents=False)
 
 
 def _write(cache: Path, cloud: SceneCloud, stamp: str) -> None:
