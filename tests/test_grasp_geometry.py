@@ -28,7 +28,7 @@ from grasping.proposals.antipodal import AntipodalConfig
 from grasping.proposals.graspnet import GraspNetUnavailableError
 from grasping.proposals.hemisphere import hemisphere_poses, plan_from_hemisphere
 from robot.hardware.transforms import look_at_opencv
-from grasping.proposals.nms import NMSConfig, grasp_nms, rotation_distance
+from grasping.proposals.nms import NMSConfig, grasp_nms, nms_indices, rotation_distance
 from grasping.point_cloud import (
     PointCloudConfig,
     clean_point_cloud,
@@ -324,6 +324,16 @@ def test_nms_merges_duplicates_and_flipped_twins():
     assert len(grasp_nms(deep, NMSConfig(0.02, 30.0))) == 2
 
 
+def test_nms_never_lets_a_less_trusted_grasp_merge_away_a_trusted_duplicate():
+    """Face-contact-only grasps (priority 0) may score higher than the normal-confirmed grasp (priority 1) beside
+    them; the trusted one is kept and suppresses its duplicates, the rest keep their order by score."""
+    R0 = look_at_opencv([0, 0, 0.3], [0, 0, 0])[:3, :3][:, [2, 0, 1]]
+    ts = np.array([[0, 0, 0.1], [0.004, 0, 0.1], [0.08, 0, 0.1]])
+    g = make_grasps([0.9, 0.6, 0.8], 0.04, 0.02, 0.02, np.stack([R0] * 3), ts)
+    np.testing.assert_array_equal(nms_indices(g, NMSConfig(0.02, 30.0)), [0, 2])  # by score: 0.9 absorbs 0.6
+    np.testing.assert_array_equal(nms_indices(g, NMSConfig(0.02, 30.0), priority=np.array([0, 1, 0])), [1, 2])
+
+
 # ---------------------------------------------------------------------------------------------------
 # ranking
 
@@ -409,6 +419,7 @@ def test_proposals_on_a_box_close_across_its_narrow_side():
     assert np.all(np.abs(R[:, 0, 1]) >= math.cos(math.atan(cfg.friction_coef)) - 1e-9)  # across the 4 cm side, in the cone
     straight = np.abs(R[:, 0, 1]) > 0.999
     assert straight.sum() > 5
+    assert res.confirmed[straight].all()  # exact normals on the walls confirm the pads' push
     w = res.grasps[straight, 1] - cfg.width_margin  # the contacts' distance: never under the true 4 cm (bins round out)
     assert np.all((w >= 0.04 - 1e-9) & (w <= 0.04 + 4 * cfg.bin_size + 1e-9))
     np.testing.assert_allclose(res.grasps[:, 2], DEFAULT_GRIPPER.finger_width)
@@ -583,6 +594,7 @@ def test_a_cylinder_seen_only_from_above_with_smoothed_normals_is_pinched_across
     y = rotations(res.grasps)[:, :, 1]
     across = np.abs(y[:, 1]) > 0.99  # closing along world y: across the cylinder, horizontally
     assert across.sum() >= 5
+    assert not res.confirmed[across].any()  # the face contacts' grasps: no normal passes
     w = res.grasps[across, 1] - cfg.width_margin
     assert np.all(np.abs(w - 0.028) <= 0.004)
 

@@ -37,7 +37,8 @@ a proposal is clear for the motion planner and the simulated fingers too.
    normals; it counts as antipodal when the closing axis crosses the part's major axis within the cone. Confidence in [0, 1]: ``alignment`` (the worse contact's cosine from the
    points' normals, face contacts included; 1 = the pads press straight on) and ``contact`` (share of the pad's length the run covers), weighted by
    ``confidence_weights``. At most ``max_per_seed`` grasps per seed are kept
-   (best first), then near-duplicates merge (:mod:`grasping.proposals.nms`).
+   (best first), then near-duplicates merge (:mod:`grasping.proposals.nms`); in both, the grasps the normals
+   confirm go before face-contact-only ones, so adding face contacts never displaces a grasp an exact cloud gave.
 
 Everything is in the world frame (metres): ``up`` and ``table_height`` describe the table plane.
 """
@@ -52,7 +53,7 @@ import numpy as np
 from jaxtyping import Bool, Float, Int
 from scipy.spatial import cKDTree
 
-from robot.hardware.grasp_row import empty_grasps, make_grasps
+from robot.hardware.grasp_row import SCORE, empty_grasps, make_grasps
 from grasping.point_cloud import voxel_downsample
 from grasping.proposals.nms import NMSConfig, nms_indices
 from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
@@ -147,6 +148,8 @@ class AntipodalProposals:
     """The seed (cloud index) each grasp was built from."""
     alignment: Float[np.ndarray, "G"]
     contact: Float[np.ndarray, "G"]
+    confirmed: Bool[np.ndarray, "G"]
+    """The points' normals pass the friction test (not a face contact alone)."""
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -249,7 +252,7 @@ class AntipodalProposer:
         normals = None if normals is None else _unit(np.asarray(normals, dtype=np.float64))
         up = _unit(np.asarray(cfg.up, dtype=np.float64))
         h = float(cfg.table_height)
-        empty = AntipodalProposals(empty_grasps(), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+        empty = AntipodalProposals(empty_grasps(), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, bool))
         if len(points) == 0:
             return empty
         band = self.table_band(points, up, h)
@@ -267,7 +270,7 @@ class AntipodalProposer:
         frames = obj_tree.query_ball_point(points[seeds], r=cfg.frame_radius, workers=-1)
         runs = scene.object_tree.query_ball_point(points[seeds], r=scene.run_radius, workers=-1)
 
-        rows, seed_of, aligns, contacts = [], [], [], []
+        rows, seed_of, aligns, contacts, confirms = [], [], [], [], []
         for s, fr, rp in zip(seeds, frames, runs):
             p0 = points[s]
             local = points[obj_idx[fr]] - p0
@@ -280,26 +283,31 @@ class AntipodalProposer:
             out = self._at_seed(p0, xs, ys, _unit(major), scene, scene.object_rows[np.asarray(rp, np.int64)], near, far, up, h)
             if out is None:
                 continue
-            R, t, width, depth, align, contact, is_tip = out
+            R, t, width, depth, align, contact, is_tip, confirmed = out
             conf = np.clip(cfg.confidence_weights[0] * align + cfg.confidence_weights[1] * contact, 0, 1)
             # the cap applies to the deepest grasps and to the tips separately: a tip's pads hold less material, so
-            # its contact share (and confidence) is lower by construction, and the ranking, not the cap, must judge it
-            order = np.argsort(-conf, kind="stable")
+            # its contact share (and confidence) is lower by construction, and the ranking, not the cap, must judge it.
+            # Grasps the points' normals confirm come first; face-contact-only grasps fill the places left.
+            order = np.lexsort((-conf, ~confirmed))
             keep = np.concatenate([order[~is_tip[order]][: cfg.max_per_seed], order[is_tip[order]][: cfg.max_per_seed]])
             rows.append(make_grasps(conf[keep], width[keep], g.finger_width, depth[keep], R[keep], t[keep], -1))
             seed_of.append(np.full(len(keep), s))
             aligns.append(align[keep])
             contacts.append(contact[keep])
+            confirms.append(confirmed[keep])
         if not rows:
             return empty
         grasps = np.concatenate(rows)
         seed_of, align, contact = np.concatenate(seed_of), np.concatenate(aligns), np.concatenate(contacts)
-        kept = nms_indices(grasps, cfg.nms)
-        return AntipodalProposals(grasps[kept], seed_of[kept], align[kept], contact[kept])
+        confirmed = np.concatenate(confirms)
+        # a face-contact-only grasp never merges away a normal-confirmed duplicate, whatever their scores
+        kept = nms_indices(grasps, cfg.nms, priority=confirmed.astype(np.int64))
+        kept = kept[np.argsort(-grasps[kept, SCORE], kind="stable")]  # best first by score
+        return AntipodalProposals(grasps[kept], seed_of[kept], align[kept], contact[kept], confirmed[kept])
 
     def _at_seed(self, p0, xs, ys, major, scene: "_Obstacles", run_pts: np.ndarray, near: np.ndarray, far: np.ndarray, up, h):
         """Every orientation's deepest clear grasp at one seed, and its tip grasp where there is one: (R, t, width,
-        depth, alignment, contact, is_tip), or None.
+        depth, alignment, contact, is_tip, confirmed by the normals), or None.
 
         Cheapest tests first: the cross-section (object points near the seed), the contact normals, the table
         (analytic), then the fingers against the fine cloud and the palm and body against the coarse one, each on
@@ -407,7 +415,8 @@ class AntipodalProposer:
         R = np.stack([xs[o_ok], ys[o_ok], zs[o_ok]], axis=2)
         t = p0[None] + shift[di, o_ok][:, None] * ys[o_ok]
         is_tip = np.arange(len(o_ok)) >= n_deepest
-        return R, t, width[di, o_ok], depths[di], align.reshape(D, O)[di, o_ok], contact, is_tip
+        confirmed = by_normals[di, o_ok]
+        return R, t, width[di, o_ok], depths[di], align.reshape(D, O)[di, o_ok], contact, is_tip, confirmed
 
     def _blocked(self, ok, p0, xs, ys, zs, pts, shift, half_o, w_c, depths, margin, fingers: bool) -> np.ndarray:
         """(D, O): the open (depth, orientation) pairs whose gripper boxes hold one of ``pts``."""

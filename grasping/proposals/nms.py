@@ -45,13 +45,20 @@ def rotation_distance(Ra: Float[np.ndarray, "N 3 3"], Rb: Float[np.ndarray, "N 3
     return np.arccos(np.clip((trace - 1) / 2, -1, 1))
 
 
-def nms_indices(grasps: Float[np.ndarray, "N 17"], config: Optional[NMSConfig] = None) -> Int[np.ndarray, "M"]:
-    """Indices of the kept grasps, by decreasing score (ties: lower index first)."""
+def nms_indices(
+    grasps: Float[np.ndarray, "N 17"],
+    config: Optional[NMSConfig] = None,
+    priority: Optional[Int[np.ndarray, "N"]] = None,
+) -> Int[np.ndarray, "M"]:
+    """Indices of the kept grasps, by decreasing ``priority`` (default: all equal), then score (ties: lower index
+    first). A grasp is suppressed only by a duplicate earlier in that order, so a class of grasps the caller
+    trusts more (higher priority) is never merged away by a less trusted one of higher score."""
     cfg = config or NMSConfig()
     n = len(grasps)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    order = np.lexsort((np.arange(n), -grasps[:, SCORE]))
+    prio = np.zeros(n) if priority is None else np.asarray(priority, dtype=np.float64)
+    order = np.lexsort((np.arange(n), -grasps[:, SCORE], -prio))
     rank = np.empty(n, dtype=np.int64)
     rank[order] = np.arange(n)
     R = rotations(grasps)
