@@ -51,7 +51,8 @@ class GraspCliArgs:
     llm_model: Optional[str] = None
     llm_api_key: Optional[str] = None
     planner: str = "antipodal"
-    """Grasp planner: antipodal (built in) or graspnet (needs graspnet-baseline and its checkpoint)."""
+    """Grasp planner: antipodal (built in), contact-graspnet (cgn-pytorch, installed by scripts/install.sh) or
+    graspnet (needs graspnet-baseline and its checkpoint)."""
     semantics: Literal["part", "object-times-part", "geometric"] = "part"
     """part: the paper's method; object-times-part / geometric: its ablations."""
     all_instances: bool = False

@@ -47,7 +47,7 @@ def scene_key(plan: RunPlan, scene: str) -> Dict[str, Any]:
            "scene": plan.suite.scenes[scene].to_dict(), "queries": [q.to_dict() for q in plan.suite.runnable(scene)],
            "variants": [v for v in plan.variants if v not in plan.skipped_variants],
            "single_scale": c.single_scale, "cloud": [c.cloud_resolution_scale, c.cloud_max_views],
-           "feasibility_points": c.feasibility_points,
+           "feasibility_points": c.feasibility_points, "planner": c.planner,
            "judging": dataclasses.asdict(c.judging)}
     if c.field == "nerf":
         key.update(profile=c.profile, max_steps=c.max_steps)

@@ -96,6 +96,8 @@ class BenchConfig:
     """The single-scale ablation's CLIP scale (m): about a handle's size, between part and object scales."""
     max_steps: Optional[int] = None
     """Override the profile's training steps."""
+    planner: str = "antipodal"
+    """Grasp proposals for every variant: ``antipodal`` (built in) or ``contact-graspnet`` (cgn-pytorch)."""
     capture: CaptureSettings = dataclasses.field(default_factory=CaptureSettings)
     feasibility_points: Literal["scene-cloud", "meshes"] = "scene-cloud"
     """What the motion planner checks the arm and gripper against: ``scene-cloud``, the point cloud the grasping
@@ -171,6 +173,10 @@ def make_plan(config: BenchConfig, suite: BenchSuite) -> RunPlan:
         raise BenchError("--cloud-resolution-scale must be positive and --cloud-max-views non-negative")
     if config.max_steps is not None and config.max_steps < 1:
         raise BenchError(f"--max-steps must be at least 1, got {config.max_steps}")
+    from grasping.proposals import PROPOSERS
+
+    if config.planner not in PROPOSERS:
+        raise BenchError(f"--planner must be one of {', '.join(sorted(PROPOSERS))}, got {config.planner!r}")
     if config.field == "nerf" and config.profile == "paper":
         import torch
 
@@ -205,7 +211,8 @@ def make_plan(config: BenchConfig, suite: BenchSuite) -> RunPlan:
 
 def versions() -> Dict[str, str]:
     out = {}
-    for dist in ("lerftogo", "nerfstudio", "torch", "numpy", "scipy", "open3d", "mujoco", "open-clip-torch", "pillow"):
+    for dist in ("lerftogo", "nerfstudio", "torch", "numpy", "scipy", "open3d", "mujoco", "open-clip-torch", "pillow",
+                 "cgn-pytorch"):
         try:
             out[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:

@@ -37,17 +37,17 @@ from lerftogo_eval.suite import BenchQuery
 __all__ = ["SceneRunner", "run_bench", "run_scene"]
 
 
-def grasp_config(variant: str, single_scale: float):
+def grasp_config(variant: str, single_scale: float, planner: str = "antipodal"):
     """The grasping stage's settings for a variant (everything else is the one default configuration)."""
     from grasping.grasp_query import GraspQueryConfig
 
     if variant == "no-object-mask":
-        return GraspQueryConfig(semantics="object-times-part")
+        return GraspQueryConfig(semantics="object-times-part", planner=planner)
     if variant == "geometric-only":
-        return GraspQueryConfig(semantics="geometric")
+        return GraspQueryConfig(semantics="geometric", planner=planner)
     if variant == "single-scale":
-        return GraspQueryConfig(single_scale=single_scale)
-    return GraspQueryConfig()
+        return GraspQueryConfig(single_scale=single_scale, planner=planner)
+    return GraspQueryConfig(planner=planner)
 
 
 def _plan_summary(plan: Any) -> Dict[str, Any]:
@@ -183,7 +183,7 @@ class SceneRunner:
                 rec["timings"]["llm_s"] = time.perf_counter() - t
             rec["llm"] = _plan_summary(llm_plan)
             rec["object"], rec["part"] = llm_plan.object, llm_plan.part
-        cfg = grasp_config(variant, self.plan.config.single_scale)
+        cfg = grasp_config(variant, self.plan.config.single_scale, self.plan.config.planner)
         override = self._gt_part(query) if variant == GT_PART_VARIANT else None
         result, partial = None, None
         try:

@@ -79,7 +79,8 @@ def test_bad_cli_input_exits_2_with_one_sentence(tmp_path: Path, monkeypatch: py
     for kwargs, message in [({"suite": "no_such_suite"}, "no suite 'no_such_suite'"),
                             ({"suite": "smoke", "ablations": "no-mask"}, "unknown ablation 'no-mask'"),
                             ({"suite": "smoke", "scenes": "tools"}, "has no scene 'tools'"),
-                            ({"suite": "smoke", "llm_base_url": "localhost:1234"}, "must be an http(s) URL")]:
+                            ({"suite": "smoke", "llm_base_url": "localhost:1234"}, "must be an http(s) URL"),
+                            ({"suite": "smoke", "planner": "gpd"}, "--planner must be one of antipodal, contact-graspnet")]:
         out = io.StringIO()
         rc = main(BenchConfig(output=tmp_path / "run", field="oracle", **kwargs), Console(file=out, width=400))
         assert rc == 2

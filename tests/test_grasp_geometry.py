@@ -550,6 +550,10 @@ def test_proposer_registry_and_graspnet_error(tmp_path: Path):
     ckpt.write_bytes(b"")
     with pytest.raises(GraspNetUnavailableError, match="cannot import GraspNet"):
         make_proposer("graspnet", checkpoint=ckpt, baseline_dir=tmp_path)  # no graspnet-baseline there
+    from grasping.proposals.contact_graspnet import ContactGraspNetUnavailableError
+
+    with pytest.raises(ContactGraspNetUnavailableError, match="does not exist"):
+        make_proposer("contact-graspnet", checkpoint=tmp_path / "missing.pth")
 
 
 def test_hemisphere_views_look_at_the_centre_and_merge():

@@ -16,33 +16,10 @@ import numpy as np
 from jaxtyping import Bool, Float
 
 from robot.hardware.grasp_row import check_grasps, empty_grasps, transform_grasps, translations
-from grasping.proposals.hemisphere import plan_from_hemisphere
+from grasping.proposals.hemisphere import HemisphereConfig, plan_from_hemisphere, to_camera_frame
 from grasping.proposals.nms import NMSConfig
 
 __all__ = ["GraspNetConfig", "GraspNetPlanner", "GraspNetProposer", "GraspNetUnavailableError", "HemisphereConfig"]
-
-
-def _to_camera(points: np.ndarray, normals: Optional[np.ndarray], camera_pose: np.ndarray):
-    T = np.asarray(camera_pose, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"camera_pose must be a 4x4 camera-to-world matrix, got shape {T.shape}")
-    R, t = T[:3, :3], T[:3, 3]
-    pc = (np.asarray(points, dtype=np.float64) - t) @ R
-    nc = None if normals is None else np.asarray(normals, dtype=np.float64) @ R
-    return pc, nc
-
-
-@dataclass
-class HemisphereConfig:
-    """Where the virtual cameras of a view-based planner stand (metres, degrees)."""
-
-    center: Tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Looked-at point: the workspace centre on the table (world)."""
-    radius: float = 0.45
-    """The capture's radius."""
-    views: int = 6
-    elevations_deg: Tuple[float, ...] = (30.0, 60.0)
-    nms: NMSConfig = field(default_factory=NMSConfig)
 
 
 class GraspNetUnavailableError(RuntimeError):
@@ -120,7 +97,7 @@ class GraspNetPlanner:
     ) -> Float[np.ndarray, "G 17"]:
         cfg, torch = self.config, self._torch
         T = np.asarray(camera_pose, dtype=np.float64)
-        pc, _ = _to_camera(points, None, T)
+        pc = to_camera_frame(points, T)
         front = pc[:, 2] > 0
         cloud = pc[front]
         if len(cloud) == 0:

@@ -9,7 +9,8 @@ convention (x right, y down, z forward), what GraspNet expects of its input fram
 from __future__ import annotations
 
 import math
-from typing import Optional, Protocol, Sequence, runtime_checkable
+from dataclasses import dataclass, field
+from typing import Optional, Protocol, Sequence, Tuple, runtime_checkable
 
 import numpy as np
 from jaxtyping import Bool, Float
@@ -18,7 +19,20 @@ from robot.hardware.grasp_row import check_grasps, empty_grasps
 from robot.hardware.transforms import look_at_opencv
 from grasping.proposals.nms import NMSConfig, grasp_nms
 
-__all__ = ["ViewGraspPlanner", "hemisphere_poses", "plan_from_hemisphere"]
+__all__ = ["HemisphereConfig", "ViewGraspPlanner", "hemisphere_poses", "plan_from_hemisphere", "to_camera_frame"]
+
+
+@dataclass
+class HemisphereConfig:
+    """Where the virtual cameras of a view-based planner stand (metres, degrees)."""
+
+    center: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Looked-at point: the workspace centre on the table (world)."""
+    radius: float = 0.45
+    """The capture's radius."""
+    views: int = 6
+    elevations_deg: Tuple[float, ...] = (30.0, 60.0)
+    nms: NMSConfig = field(default_factory=NMSConfig)
 
 
 @runtime_checkable
@@ -34,6 +48,14 @@ class ViewGraspPlanner(Protocol):
         """World-frame grasps (graspnetAPI rows, score = the planner's confidence) for a cloud seen from
         ``camera_pose``; ``object_mask`` optionally limits grasps to one object's points."""
         ...
+
+
+def to_camera_frame(points: Float[np.ndarray, "N 3"], camera_pose: Float[np.ndarray, "4 4"]) -> Float[np.ndarray, "N 3"]:
+    """World points in the frame of the camera whose camera-to-world matrix is ``camera_pose``."""
+    T = np.asarray(camera_pose, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"camera_pose must be a 4x4 camera-to-world matrix, got shape {T.shape}")
+    return (np.asarray(points, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]
 
 
 def hemisphere_poses(
