@@ -26,6 +26,7 @@ from __future__ import annotations
 import functools
 import importlib
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -130,7 +131,8 @@ class ContactGraspNetProposer:
         mean = pts[pick].mean(axis=0)
         cloud = torch.as_tensor(pts[pick] - mean, dtype=torch.float32, device=cfg.device)
         batch = torch.zeros(len(cloud), dtype=torch.long, device=cfg.device)
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Using torch.cross without specifying the dim")  # the package's
             idx = fps(cloud, batch, min(1.0, cfg.num_contacts / len(cloud)))
             _, poses, logits, _, _, _ = self.net(
                 cloud[:, 3:], pcd_poses=cloud, batch=batch, idxs=idx, gripper_depth=0.0, gripper_width=2 * g.max_opening)
