@@ -101,4 +101,7 @@ def test_the_released_network_grasps_a_box_across_its_narrow_side():
     assert full.sum() >= 5 and np.all(w >= 0.04 - 1e-3)  # never under the box's 4 cm (a tilted slab crosses more)
     assert abs(np.median(w) - 0.04) <= 0.004
     assert np.all(np.abs(t[:, :2]) <= [0.03, 0.05]) and np.all(t[:, 2] <= 0.11)  # centres on the box
+    for i in range(len(grasps)):  # the open gripper stays above the table (the depth gives way where it must)
+        corners = np.concatenate([b.corners() for b in DEFAULT_GRIPPER.grasp_boxes(grasps[i, 1], grasps[i, 3])])
+        assert np.min(corners @ R[i][2] + t[i, 2]) >= proposer.config.finger_table_margin - 1e-9
     np.testing.assert_array_equal(proposer.propose(points, None, None, mask), grasps)  # seeded

@@ -15,7 +15,7 @@ grasp whose finger touches that point: approach, closing direction, width and a 
    (cgn-pytorch's README; its sample scenes are so): unlike GraspNet, no virtual cameras;
 2. a grasp is kept when its contact point is an object point and its confidence is at least ``min_confidence``;
 3. rows: the fingertips half a pad beyond the network's contact (``depth = pad_length / 2``), so the contact
-   lies mid-pad rather than on the pad's edge; ``width`` and ``t`` from the material between the pads, measured
+   lies mid-pad rather than on the pad's edge, or less where that would put a finger under the table; ``width`` and ``t`` from the material between the pads, measured
    on the object's points (the network's width head gives zero for most grasps of a 4 cm box); a grasp whose
    material does not fit the opening is dropped; the network's own gripper (a Panda's) is not the robot's, so what the robot's gripper
    hits is the motion planner's test, as for GraspNet. Near-duplicates merge by NMS.
@@ -68,6 +68,11 @@ class ContactGraspNetConfig:
     """Across the pads, empty stretches longer than this end the material the fingers close on (the sampler's)."""
     width_margin: float = AntipodalConfig.width_margin
     """The row's width is the measured contact distance plus this (the sampler's)."""
+    table_height: float = AntipodalConfig.table_height
+    finger_table_margin: float = AntipodalConfig.finger_table_margin
+    """The open gripper's lowest corner stays this far above the table plane (the sampler's)."""
+    depth_steps: int = 5
+    """Fingertip depths tried from half a pad beyond the contacts up to the contacts' level."""
     gripper: ParallelGripper = field(default_factory=lambda: DEFAULT_GRIPPER)
     nms: NMSConfig = field(default_factory=NMSConfig)
     seed: int = 0
@@ -149,8 +154,31 @@ class ContactGraspNetProposer:
         centre, width, held = self._material_between_pads(pts[is_obj], R, centre)
         if not held.any():
             return empty_grasps()
-        rows = make_grasps(conf[keep][held], width[held], g.finger_width, g.pad_length / 2, R[held], centre[held], -1)
+        depth = self._depth_above_table(R[held], centre[held], width[held])
+        ok = depth >= 0
+        if not ok.any():
+            return empty_grasps()
+        rows = make_grasps(conf[keep][held][ok], width[held][ok], g.finger_width, depth[ok], R[held][ok],
+                           centre[held][ok], -1)
         return grasp_nms(rows, cfg.nms)
+
+    def _depth_above_table(self, R: Float[np.ndarray, "G 3 3"], centre: Float[np.ndarray, "G 3"],
+                           width: Float[np.ndarray, "G"]) -> Float[np.ndarray, "G"]:
+        """The fingertips' depth beyond the contacts: half a pad (the contact mid-pad) where the open gripper stays
+        ``finger_table_margin`` above the table, else the deepest of ``depth_steps`` shallower ones that does; -1
+        where none does. A flat tool's contacts are 1-2 cm above the table: half a pad deeper is under it."""
+        cfg, g = self.config, self.config.gripper
+        up = np.array([0.0, 0.0, 1.0])
+        out = np.full(len(centre), -1.0)
+        for d in np.linspace(g.pad_length / 2, 0.0, cfg.depth_steps):  # deepest first
+            todo = out < 0
+            if not todo.any():
+                break
+            for i in np.flatnonzero(todo):
+                corners = np.concatenate([b.corners() for b in g.grasp_boxes(width[i], d)])
+                if np.min(corners @ (R[i].T @ up)) + centre[i] @ up >= cfg.table_height + cfg.finger_table_margin:
+                    out[i] = d
+        return out
 
     def _material_between_pads(self, obj: Float[np.ndarray, "M 3"], R: Float[np.ndarray, "G 3 3"],
                                centre: Float[np.ndarray, "G 3"]):
