@@ -203,8 +203,30 @@ def cloud_from_views(scene: GraspScene, views: List[SceneView], config: Optional
         cleanup = replace(cleanup, workspace_lower=tuple(map(float, lo)), workspace_upper=tuple(map(float, hi)))
     p, c, n = _clean(pts, cols, nrms, cleanup)
     if len(p) == 0:
-        raise ValueError(f"scene {scene.name!r}: no points inside the workspace box {cleanup.workspace_lower}..{cleanup.workspace_upper}")
+        raise ValueError(f"scene {scene.name!r}: no points inside the workspace box {cleanup.workspace_lower}.."
+                         f"{cleanup.workspace_upper}{_in_front_of_the_cameras(views)}")
     return SceneCloud(p, c.astype(np.float32), n)
+
+
+def _in_front_of_the_cameras(views: List[SceneView]) -> str:
+    """Why a cloud can be empty, where the views say so: each view's surfaces lie nearer its camera than the next
+    camera stands (a trained model whose density sits at its cameras: a collapsed training)."""
+    cams = np.array([v.camera.position for v in views])
+    if len(cams) < 2:
+        return ""
+    ratios, seen = [], []
+    for i, v in enumerate(views):
+        if not v.valid.any():
+            continue
+        gap = np.delete(np.linalg.norm(cams - cams[i], axis=1), i).min()
+        d = float(np.median(np.linalg.norm(v.points[v.valid] - v.camera.position, axis=-1)))
+        if gap > 0:
+            ratios.append(d / gap)
+            seen.append(d)
+    if not ratios or np.median(ratios) >= 1.0:
+        return ""
+    return (f": every view's surfaces lie nearer its camera than the next camera stands (median {np.median(seen):.4f} m), "
+            f"so the model's density sits at its cameras (a collapsed training); retrain it")
 
 
 def _clean(points: np.ndarray, colors: np.ndarray, normals: np.ndarray, cfg: PointCloudConfig):

@@ -225,3 +225,25 @@ def test_pixels_without_a_single_depth_give_no_point_in_either_cloud():
     points, _, _, _ = object_centric_cloud(scene, np.array([0.0, 0.0, 0.06]), ObjectExtractionConfig(voxel_size=0.0))
     assert len(points) > 100
     assert (_surface_distance(points) > 0.005).sum() == 0
+
+
+class CollapsedBoxOnTable(BoxOnTable):
+    """The box scene as a collapsed training renders it: every ray stops 1 mm in front of its camera."""
+
+    def render(self, camera: VirtualCamera, phrases=(), with_dino: bool = True) -> SceneView:
+        view = super().render(camera, phrases, with_dino)
+        ray = view.points - camera.position
+        unit = ray / np.maximum(np.linalg.norm(ray, axis=-1, keepdims=True), 1e-9)
+        return replace(view, points=camera.position + 0.001 * unit, depth=np.where(view.valid, 0.001, 0.0),
+                       valid=np.ones_like(view.valid))
+
+
+def test_a_model_with_its_density_at_the_cameras_is_named_in_the_error():
+    scene = CollapsedBoxOnTable()
+    with pytest.raises(ValueError, match="no points inside the workspace box.*collapsed training"):
+        cloud_from_views(scene, render_cloud_views(scene), SceneCloudConfig(min_confirming_views=0))
+    with pytest.raises(ValueError) as err:  # an empty box for another reason says only what it knows
+        cloud_from_views(BoxOnTable(), render_cloud_views(BoxOnTable()), SceneCloudConfig(
+            min_confirming_views=0, use_scene_workspace=False,
+            cleanup=replace(SceneCloudConfig().cleanup, workspace_lower=(5.0, 5.0, 5.0), workspace_upper=(6.0, 6.0, 6.0))))
+    assert "collapsed" not in str(err.value)
