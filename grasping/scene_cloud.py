@@ -174,6 +174,10 @@ def scene_point_cloud(scene: GraspScene, config: Optional[SceneCloudConfig] = No
     return cloud_from_views(scene, render_cloud_views(scene, cfg, progress), cfg)
 
 
+class EmptySceneCloudError(ValueError):
+    """The rendered views leave no point in the workspace: there is nothing of the scene to grasp."""
+
+
 def cloud_from_views(scene: GraspScene, views: List[SceneView], config: Optional[SceneCloudConfig] = None) -> SceneCloud:
     """The cleaned cloud of rendered ``views`` (the module docstring's rules, in order)."""
     cfg = config or SceneCloudConfig()
@@ -203,8 +207,8 @@ def cloud_from_views(scene: GraspScene, views: List[SceneView], config: Optional
         cleanup = replace(cleanup, workspace_lower=tuple(map(float, lo)), workspace_upper=tuple(map(float, hi)))
     p, c, n = _clean(pts, cols, nrms, cleanup)
     if len(p) == 0:
-        raise ValueError(f"scene {scene.name!r}: no points inside the workspace box {cleanup.workspace_lower}.."
-                         f"{cleanup.workspace_upper}{_in_front_of_the_cameras(views)}")
+        raise EmptySceneCloudError(f"scene {scene.name!r}: no points inside the workspace box {cleanup.workspace_lower}.."
+                                   f"{cleanup.workspace_upper}{_in_front_of_the_cameras(views)}")
     return SceneCloud(p, c.astype(np.float32), n)
 
 

@@ -28,7 +28,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from lerftogo_eval.assets import (RESULT_FORMAT, capture_scene, feature_extractors, jsonable, load_or_build_scene_cloud,
                                   scene_key, train_scene, write_json)
 from lerftogo_eval.figure import FigureConfig, png_bytes, query_panel, scene_figure
-from lerftogo_eval.funnel import FunnelConfig, QueryEvidence, failure_stage
+from lerftogo_eval.funnel import FunnelConfig, FunnelRecord, QueryEvidence, failure_stage
 from lerftogo_eval.judging import judge_grasps
 from lerftogo_eval.plan import CONSOLE, GT_PART_VARIANT, LLM_VARIANT, MAIN_VARIANT, RunPlan
 from lerftogo_eval.report import VARIANTS, build_report, write_report
@@ -87,7 +87,13 @@ class SceneRunner:
         self.feature_extractors = feature_extractors(self.field_scene, plan.config.field)
 
         t = time.perf_counter()
-        self.cloud, self.reused_cloud = load_or_build_scene_cloud(plan, self.field_scene, model_config, cloud_cache)
+        from grasping.scene_cloud import EmptySceneCloudError
+
+        self.cloud_error: Optional[str] = None
+        try:
+            self.cloud, self.reused_cloud = load_or_build_scene_cloud(plan, self.field_scene, model_config, cloud_cache)
+        except EmptySceneCloudError as err:  # every query of the scene fails, the suite goes on
+            self.cloud, self.reused_cloud, self.cloud_error = None, False, f"{type(err).__name__}: {err}"
         self.timings["scene_cloud_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -100,7 +106,7 @@ class SceneRunner:
 
             obstacles = scene_surface_points(self.sim_scene)
         else:
-            obstacles = self.cloud.points
+            obstacles = self.cloud.points if self.cloud is not None else np.zeros((0, 3))
         self.motion = MotionPlannerConfig().setup(obstacles)
         self.q_start = np.asarray(RobotSetup().home_q, dtype=float)
         self.executor = _TimedSimExecutor(self.sim_scene, self.execution, self.world)
@@ -160,9 +166,14 @@ class SceneRunner:
         if variant == GT_PART_VARIANT and not judged_query:
             return None
         t_query = time.perf_counter()
+        if variant == LLM_VARIANT and not query.task:
+            return None
+        if self.cloud_error is not None:
+            rec["error"] = self.cloud_error
+            if judged_query:
+                rec["funnel"] = FunnelRecord("coverage", f"the scene cloud is empty ({self.cloud_error})").to_dict()
+            return rec
         if variant == LLM_VARIANT:
-            if not query.task:
-                return None
             if self.llm_failed:
                 rec["error"] = f"LLM not asked: {self.llm_failed}"
                 return rec
@@ -370,7 +381,7 @@ def run_scene(plan: RunPlan, scene: str, progress: Optional[Progress] = None, co
               "feature_source": runner.feature_source, "feature_extractors": runner.feature_extractors,
               "capture": str(capture_dir), "reused_capture": reused_capture,
               "model_config": None if model_config is None else str(model_config), "reused_model": reused_model,
-              "figure": figure, "timings": timings, "num_cloud_points": int(len(runner.cloud)),
+              "figure": figure, "timings": timings, "num_cloud_points": 0 if runner.cloud is None else int(len(runner.cloud)),
               "reused_cloud": runner.reused_cloud, "kinds": {o.id: o.kind for o in runner.sim_scene.objects},
               "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"), "queries": records}
     write_json(scene_dir / "result.json", result)

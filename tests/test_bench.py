@@ -258,3 +258,28 @@ def test_demo_maps_its_query_to_the_scene_and_rejects_bad_input(tmp_path: Path) 
         assert main(DemoConfig(output=tmp_path / "demo", **kwargs), Console(file=out, width=400)) == 2
         assert message in out.getvalue() and len(out.getvalue().strip().splitlines()) == 1
     assert not (tmp_path / "demo").exists()
+
+
+def test_a_scene_with_an_empty_cloud_fails_its_queries_and_the_suite_goes_on(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A collapsed training leaves no point in the workspace: that scene's queries fail at `coverage`, with the
+    reason, and the report is still written (the bench used to stop with a traceback)."""
+    import lerftogo_eval.runner as runner
+    from grasping.scene_cloud import EmptySceneCloudError
+    from lerftogo_eval.bench import BenchConfig, main
+
+    def empty(*args, **kwargs):
+        raise EmptySceneCloudError("scene 'mugs': no points inside the workspace box (a collapsed training)")
+
+    monkeypatch.setattr(runner, "load_or_build_scene_cloud", empty)
+    monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
+    out = tmp_path / "run"
+    log = io.StringIO()
+    assert main(BenchConfig(suite="smoke", output=out, field="oracle", llm=False, progress=False), Console(file=log, width=300)) == 0
+    report = json.loads((out / "report.json").read_text())
+    queries = report["queries"]
+    assert len(queries) == 2
+    for q in queries:
+        assert q["error"].startswith("EmptySceneCloudError: scene 'mugs': no points") and q["success"] is False
+        assert q["funnel"]["stage"] == "coverage" and "collapsed training" in q["funnel"]["detail"]
+    assert report["scenes"]["mugs"]["num_cloud_points"] == 0
+    assert "EmptySceneCloudError" in log.getvalue()
