@@ -45,9 +45,7 @@ def grasp_config(variant: str, single_scale: float, planner: str = "antipodal"):
         return GraspQueryConfig(semantics="object-times-part", planner=planner)
     if variant == "geometric-only":
         return GraspQueryConfig(semantics="geometric", planner=planner)
-    if variant == "single-scale":
-        return GraspQueryConfig(single_scale=single_scale, planner=planner)
-    return GraspQueryConfig(planner=planner)
+    return GraspQueryConfig(single_scale=single_scale if variant == "single-scale" else None, planner=planner)
 
 
 def _plan_summary(plan: Any) -> Dict[str, Any]:

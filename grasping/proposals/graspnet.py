@@ -10,14 +10,13 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Optional
 
 import numpy as np
 from jaxtyping import Bool, Float
 
 from robot.hardware.grasp_row import check_grasps, empty_grasps, transform_grasps, translations
 from grasping.proposals.hemisphere import HemisphereConfig, plan_from_hemisphere, to_camera_frame
-from grasping.proposals.nms import NMSConfig
 
 __all__ = ["GraspNetConfig", "GraspNetPlanner", "GraspNetProposer", "GraspNetUnavailableError", "HemisphereConfig"]
 

@@ -17,7 +17,7 @@ import importlib.resources
 import math
 import sys
 import types
-from typing import Iterator, Optional, Tuple
+from typing import Iterator, Optional
 
 import numpy as np
 import torch
