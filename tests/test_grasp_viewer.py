@@ -268,8 +268,8 @@ def test_scene_nodes_reach_the_browser(served):
     assert set(app.grasp_node_names()) <= set(meshes)
     best = meshes[f"{GRASP_NODE_PREFIX}000"]
     assert best["color"] == int.from_bytes(bytes(_colormap(app.config.grasp_colormap, np.array([1.0]))[0]), "big")
-    clouds = {m["name"]: m for m in browser.messages("PointCloudMessage")}
-    assert {CLOUD_NODE, MASK_NODE} <= set(clouds)
+    clouds = _wait(lambda: (lambda got: got if {CLOUD_NODE, MASK_NODE} <= set(got) else None)(
+        {m["name"]: m for m in browser.messages("PointCloudMessage")}), 10, "the scene cloud and the object mask")
     mask_bytes = np.frombuffer(clouds[MASK_NODE]["points"], np.float32).reshape(-1, 3)
     assert len(mask_bytes) == summary.num_object_points
     assert not nodes[MASK_NODE].visible  # the mask toggle starts off
