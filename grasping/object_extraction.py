@@ -3,7 +3,8 @@
 1. Render a top-down view; the foreground is a threshold on the first principal component of its DINO
    features, oriented so that the table is background (:func:`grasping.foreground.foreground_mask`).
 2. Query the object phrase at the surface points of the foreground pixels (so the scale search sees the
-   foreground only); the most relevant one is the 3D seed point.
+   foreground only); the most relevant one is the 3D seed point. Only pixels with a single depth
+   (:func:`single_depth`) are queried: a hazy pixel's point may float above the object it shows.
 3. Render an object-centric point cloud from ``orbit_views`` cameras spaced over +-``orbit_half_span_deg``
    about the vertical axis through the seed (colour, depth and DINO per point).
 4. Flood-fill from the seed over that cloud, adding neighbours within ``flood_fill.radius`` whose
@@ -41,7 +42,7 @@ from grasping.scene import MAX_DEPTH_SPREAD, GraspScene, PointRelevancy, SceneVi
 from grasping.view_normals import view_normals
 
 __all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "competing_phrases", "extract_objects",
-           "orbit_cameras", "seed_search", "top_down_camera"]
+           "orbit_cameras", "seed_search", "single_depth", "top_down_camera"]
 
 
 class ObjectNotFoundError(RuntimeError):
@@ -203,6 +204,16 @@ def seed_search(scene: GraspScene, points: Float[np.ndarray, "N 3"], phrase: str
     return search
 
 
+def single_depth(view: SceneView) -> Bool[np.ndarray, "H W"]:
+    """The view's valid pixels whose ray has a single depth (:data:`grasping.scene.MAX_DEPTH_SPREAD`). Only these
+    may seed an object: a hazy pixel's median depth can lie centimetres above the object it shows (a trained
+    NeRF's haze over a glass's bowl put the seed 3 cm above the rim), so its 3D point is on nothing and the orbit
+    views around it miss the object. Views without a spread (exact geometry) trust every valid pixel."""
+    if view.depth_spread is None:
+        return view.valid.copy()
+    return view.valid & (view.depth_spread <= MAX_DEPTH_SPREAD)
+
+
 def _instance_seeds(relevancy: np.ndarray, fg: np.ndarray, config: ObjectExtractionConfig) -> List[Tuple[int, float]]:
     """(flat pixel index, relevancy) of the best pixel of each foreground region, best first, within the margin."""
     regions, n = ndimage.label(fg)
@@ -211,7 +222,8 @@ def _instance_seeds(relevancy: np.ndarray, fg: np.ndarray, config: ObjectExtract
     for r in range(1, n + 1):
         idx = np.flatnonzero(flat_reg == r)
         j = idx[int(np.argmax(flat_rel[idx]))]
-        seeds.append((int(j), float(flat_rel[j])))
+        if np.isfinite(flat_rel[j]):  # a region none of whose pixels may seed (no single depth) gives no seed
+            seeds.append((int(j), float(flat_rel[j])))
     seeds.sort(key=lambda s: -s[1])
     if not seeds:
         return []
@@ -309,12 +321,16 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
     fg, projection = foreground_mask(view.dino, cfg.foreground, valid=view.valid)
     if not fg.any():
         raise ObjectNotFoundError(f"the top-down view of {scene.name!r} has no foreground (nothing stands out from the table)")
-    search = seed_search(scene, view.points[fg], phrase, cfg)
+    seedable = fg & single_depth(view)
+    if not seedable.any():
+        raise ObjectNotFoundError(f"no foreground pixel of the top-down view of {scene.name!r} has a single depth "
+                                  f"(every one spreads its ray's weight over more than {MAX_DEPTH_SPREAD * 100:.0f} cm)")
+    search = seed_search(scene, view.points[seedable], phrase, cfg)
     rel_img = np.zeros(fg.shape)
-    rel_img[fg] = search.relevancy
+    rel_img[seedable] = search.relevancy
     t_fg = time.perf_counter() - t0 - t_render
     results = []
-    for rank, (pix, value) in enumerate(_instance_seeds(np.where(fg, rel_img, -np.inf), fg, cfg)):
+    for rank, (pix, value) in enumerate(_instance_seeds(np.where(seedable, rel_img, -np.inf), fg, cfg)):
         t1 = time.perf_counter()
         seed = view.points.reshape(-1, 3)[pix].copy()
         points, colors, dino, normals = object_centric_cloud(scene, seed, cfg, top_down=view)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Dict, Tuple
+from typing import Dict, Sequence, Tuple
 
 import numpy as np
 import pytest
@@ -155,6 +155,66 @@ def test_absent_object_fails_with_a_clear_message(gt_scenes):
     scene, _ = gt_scenes["tools"]
     with pytest.raises(ObjectNotFoundError, match="nothing in 'tools' is relevant to 'lollipop'"):
         extract_objects(scene, "lollipop")
+
+
+class _HazeOver:
+    """A ground-truth scene with a trained NeRF's haze over one object: on every other pixel of that object a render
+    shows a point ``lift`` metres above the surface, with its ray's weight spread over ``lift``, and the object's phrase
+    reads a little more relevant there than on the surface (the language field renders the ray, not the point).
+    The bottles scene's cpu-fast NeRF put both spray bottles' best top-down pixels in such haze (spreads of
+    10-37 cm), so each seed floated above its bottle and the orbit views around it saw nothing of it."""
+
+    def __init__(self, inner, object_ids: Sequence[str], lift: float = 0.03, every_other: bool = True) -> None:
+        self._inner, self._lift, self._every_other = inner, lift, every_other
+        self._labels = [k for k, o in enumerate(inner.labels.object_ids) if o in object_ids]
+        self._hazy: list = []
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def render(self, camera, phrases=(), with_dino=True):
+        from dataclasses import replace
+
+        view = self._inner.render(camera, phrases, with_dino)
+        on = np.isin(self._inner.label_of_points(view.points.reshape(-1, 3)).reshape(view.valid.shape), self._labels)
+        yy, xx = np.indices(on.shape)
+        hazy = on & view.valid & (((yy + xx) % 2 == 0) | (not self._every_other))
+        points = view.points.copy()
+        points[hazy, 2] += self._lift
+        self._hazy.append(points[hazy])
+        return replace(view, points=points, depth_spread=np.where(hazy, self._lift, 0.001))
+
+    def relevancy_at(self, points, phrase, mask=None, scales=None):
+        from scipy.spatial import cKDTree
+
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        hazy = np.zeros(len(pts), dtype=bool)
+        if self._hazy and len(np.concatenate(self._hazy)):
+            hazy = cKDTree(np.concatenate(self._hazy)).query(pts)[0] < 1e-9
+        ground = pts.copy()
+        ground[hazy, 2] -= self._lift
+        scales = tuple(scales or self._inner.query_scales)
+        per = self._inner.per_scale_relevancy(ground, [phrase], scales)[phrase]
+        per[hazy] = np.minimum(per[hazy] + 0.01, 1.0)
+        return relevancy_scale_search(per, scales, mask)
+
+
+@pytest.mark.slow
+def test_the_seed_is_never_a_pixel_without_a_single_depth(gt_scenes):
+    """The object's haze is its most relevant part of the top-down view, yet the seed is a pixel with a single depth,
+    on the object's surface, and the mask is the object's."""
+    from grasping.object_extraction import ObjectNotFoundError, extract_objects
+
+    inner, _ = gt_scenes["mugs"]
+    found = extract_objects(_HazeOver(inner, ["blue_mug"]), "blue mug")[0]
+    seed_label = int(inner.label_of_points(found.seed[None], max_distance=0.004)[0])
+    assert inner.labels.object_ids[seed_label] == "blue_mug", found.seed
+    labels = inner.label_of_points(found.points)
+    assert np.mean([inner.labels.object_ids[k] == "blue_mug" for k in labels]) > 0.95
+    # haze over every object: nothing may seed, and the error says why
+    everything = _HazeOver(inner, [o for o in inner.labels.object_ids if o], every_other=False)
+    with pytest.raises(ObjectNotFoundError, match="no foreground pixel of the top-down view of 'mugs' has a single depth"):
+        extract_objects(everything, "blue mug")
 
 
 @pytest.mark.slow
