@@ -5,12 +5,16 @@ What differs from Nerfacto, and why:
 
 * every hash grid (the field's and the proposal networks') is :class:`lerftogo_method.hash_encoding.HashEncoding`,
   a pure-torch grid with a sparse-friendly backward, so no tiny-cuda-nn is needed and the CPU is usable;
+* the scene contraction computes its L-inf norm as ``abs().amax`` (:mod:`lerftogo_method.contraction`): the same
+  values, without ``torch.linalg.norm``'s slow CPU reduction;
 * optional wider density/colour/transient heads (``large_heads``), which the paper found converge faster
   and cope better with specularities and robot shadows;
 * the SparseNeRF local depth-ranking loss against a monocular depth prior, off while poses settle and
   then ramped in (:class:`lerftogo_method.schedule.StagedScheduleConfig`);
 * gradient scaling by squared camera distance with a *metric* reference distance;
 * LPIPS is never downloaded (:mod:`lerftogo_method.lazy_lpips`);
+* building the model keeps large freed CPU blocks in the heap (:mod:`lerftogo_method.cpu_memory`): torch
+  allocates each chunk's temporaries anew, and glibc would otherwise page-fault them in afresh every time;
 * with a language field, a viewer query box (``object; part``) and a stable ``dino_pca`` colour output
   (:mod:`lerftogo_method.viewer_query`).
 
@@ -46,6 +50,8 @@ from lerftogo_method.relevancy import (CANONICAL_NEGATIVES, DEFAULT_MAX_SEARCH_P
                                        subsampled_scale_search)
 from lerftogo_method.gradient_scaling import scale_gradients_by_distance
 from lerftogo_method.hash_encoding import HashEncoding
+from lerftogo_method.contraction import replace_scene_contractions
+from lerftogo_method.cpu_memory import keep_freed_memory
 from lerftogo_method.lazy_lpips import lpips_without_download
 from lerftogo_method.schedule import StagedScheduleConfig
 from lerftogo_method.viewer_query import StableDinoPca, ViewerQuery, object_region_in_view
@@ -197,6 +203,7 @@ class LerfTogoModel(NerfactoModel):
     config: LerfTogoModelConfig
 
     def populate_modules(self) -> None:
+        keep_freed_memory()  # training, ns-export, the viewer and every query render on this process's CPU heap
         cfg = self.config
         cfg.implementation = "torch"  # nerfstudio's torch grids are built, then replaced below
         if cfg.large_heads:
@@ -206,6 +213,7 @@ class LerfTogoModel(NerfactoModel):
         with lpips_without_download():
             super().populate_modules()
         replace_hash_encodings(self)
+        replace_scene_contractions(self)
         self.field.direction_encoding = PerRayDirectionEncoding(self.field.direction_encoding)  # no parameters: same checkpoint
         metadata = self.kwargs.get("metadata") or {}
         self.scene_units_per_metre = float(metadata.get(SCENE_UNITS_PER_METRE, 1.0))

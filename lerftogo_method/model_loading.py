@@ -110,16 +110,36 @@ def load_trained_model(config_path: Path, eval_num_rays_per_chunk: Optional[int]
     """``(config, pipeline, checkpoint path, step)`` as nerfstudio's ``eval_setup`` returns them, for a
     checked and path-resolved ``lerftogo`` config; :class:`ModelLoadError` otherwise."""
     import torch
-    from nerfstudio.configs.method_configs import all_methods
-    from nerfstudio.utils.eval_utils import eval_load_checkpoint
+
+    from lerftogo_method.lerftogo_config import lerftogo, lerftogo_cpu
 
     config = read_trainer_config(config_path)
-    if config.method_name in all_methods:
-        config.pipeline.datamanager._target = all_methods[config.method_name].pipeline.datamanager._target
+    # As nerfstudio's eval_setup does, the datamanager is the method's current one; read from our own two method
+    # specifications, not nerfstudio's method_configs, whose plugin discovery costs ~3 s on every query start.
+    methods = {"lerftogo": lerftogo, "lerftogo-cpu": lerftogo_cpu}
+    if config.method_name in methods:
+        config.pipeline.datamanager._target = methods[config.method_name].config.pipeline.datamanager._target
     if eval_num_rays_per_chunk:
         config.pipeline.model.eval_num_rays_per_chunk = eval_num_rays_per_chunk
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     pipeline = config.pipeline.setup(device=device, test_mode=test_mode)
     pipeline.eval()
-    checkpoint, step = eval_load_checkpoint(config, pipeline)
+    checkpoint, step = _load_checkpoint(config, pipeline)
     return config, pipeline, checkpoint, step
+
+
+def _load_checkpoint(config, pipeline) -> Tuple[Path, int]:
+    """Load ``config.load_step`` (default: the latest ``step-*.ckpt`` in ``config.load_dir``) into ``pipeline``.
+    What nerfstudio's ``eval_load_checkpoint`` does; its module imports ``method_configs`` (plugin discovery,
+    ~3 s) on every query start, so it is not used."""
+    import torch
+
+    steps = {int(p.stem.split("-", 1)[1]): p for p in Path(config.load_dir).glob("step-*.ckpt") if p.stem.split("-", 1)[1].isdigit()}
+    step = config.load_step if config.load_step is not None else max(steps, default=None)
+    path = steps.get(step) if step is not None else None
+    if path is None:
+        raise ModelLoadError(f"no checkpoint step-{step}.ckpt in {config.load_dir}" if step is not None else
+                             f"no checkpoint in {config.load_dir}: training did not reach its first save")
+    state = torch.load(path, map_location="cpu")
+    pipeline.load_pipeline(state["pipeline"], state["step"])
+    return path, int(step)

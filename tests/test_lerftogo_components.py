@@ -114,6 +114,23 @@ def test_model_uses_our_hash_grids_and_never_downloads_lpips(tmp_path, monkeypat
     assert model.scene_units_per_metre == 2.0
 
 
+def test_every_scene_contraction_is_the_fast_one_with_the_same_values():
+    from nerfstudio.field_components.spatial_distortions import SceneContraction
+
+    from lerftogo_method.contraction import LinfSceneContraction
+
+    model = _tiny_model()
+    users = [model.field, *model.proposal_networks]
+    assert all(isinstance(m.spatial_distortion, LinfSceneContraction) for m in users)
+    assert len({id(m.spatial_distortion) for m in users}) == 1  # still one shared contraction
+    assert not any(type(m) is SceneContraction for m in model.modules())
+    x = torch.randn(4096, 8, 3) * 3  # inside and outside the unit cube, and exact ties
+    x[0, 0] = torch.tensor([2.0, -2.0, 1.0])
+    x[0, 1] = torch.tensor([0.5, 0.5, -0.5])
+    assert torch.equal(model.field.spatial_distortion(x), SceneContraction(order=float("inf"))(x))
+    assert sum(v.numel() for k, v in model.state_dict().items() if "spatial_distortion" in k) == 0  # checkpoints unchanged
+
+
 def test_large_heads_widen_the_mlps():
     small, large = _tiny_model(), _tiny_model(large_heads=True)
     assert large.config.hidden_dim == 128 and small.config.hidden_dim == 64

@@ -1,0 +1,42 @@
+"""keep_freed_memory: large blocks freed by torch are reused without page faults (each case in its own process)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+_SCRIPT = """
+import resource, sys, torch
+from lerftogo_method.cpu_memory import keep_freed_memory
+print(keep_freed_memory() if sys.argv[1] == "keep" else "-")
+for _ in range(12):  # 64 MiB blocks; with the heap kept, glibc settles on where they go after about eight
+    x = torch.ones(16 << 20); del x
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    x = torch.ones(16 << 20); del x
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+_PAGES = 5 * (64 << 20) // 4096  # what five fresh 64 MiB blocks cost in 4 KiB page faults
+
+
+def _run(mode: str, **env: str):
+    out = subprocess.run([sys.executable, "-c", _SCRIPT, mode], capture_output=True, text=True, check=True,
+                         env={**os.environ, **env}).stdout.split()
+    return out[0], int(out[1])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_freed_blocks_are_reused_without_page_faults():
+    applied, kept = _run("keep")
+    _, default = _run("default")
+    assert applied == "True"
+    assert default > _PAGES // 2  # glibc's default: every fresh block faults its pages in again
+    assert kept < _PAGES // 20, (kept, default)
+
+
+def test_the_environment_can_leave_malloc_alone():
+    applied, _ = _run("keep", LERFTOGO_SYSTEM_MALLOC="1")
+    assert applied == "False"
