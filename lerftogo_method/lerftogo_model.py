@@ -44,7 +44,7 @@ from torch import Tensor, nn
 
 from lerftogo_method.dataparser import SCENE_UNITS_PER_METRE
 from lerftogo_method.depth_ranking import depth_ranking_loss
-from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, render_clip, render_features,
+from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, render_clip_head, render_features,
                                             top_weight_samples)
 from lerftogo_method.relevancy import (CANONICAL_NEGATIVES, DEFAULT_MAX_SEARCH_POINTS, ScaleSearchResult, relevancy,
                                        subsampled_scale_search)
@@ -312,9 +312,11 @@ class LerfTogoModel(NerfactoModel):
             out = []
             for i in range(0, f.shape[0], self.config.language_chunk):
                 fc = f[i: i + self.config.language_chunk]
-                emb = lf.clip(fc, torch.full((*fc.shape[:-1], 1), scale, device=fc.device))
+                scale_m = torch.full((*fc.shape[:-1], 1), scale, device=fc.device)
                 if w is not None:
-                    emb = render_clip(w[i: i + self.config.language_chunk], emb)
+                    emb = render_clip_head(w[i: i + self.config.language_chunk], lf.clip_head(fc, scale_m))
+                else:
+                    emb = lf.clip(fc, scale_m)
                 out.append(relevancy(emb, positive, negatives))
             return torch.cat(out) if out else torch.zeros(0, device=feats.device)
 
@@ -363,7 +365,7 @@ class LerfTogoModel(NerfactoModel):
             outputs["dino"] = render_features(weights, lf.dino(feats))
             if angle is not None:
                 scale_m = angle[..., None, :] * dist / self.scene_units_per_metre
-                outputs["clip"] = render_clip(weights, lf.clip(feats, scale_m))
+                outputs["clip"] = render_clip_head(weights, lf.clip_head(feats, scale_m))
             return outputs
         raise RuntimeError("inference renders language through render_camera, not per ray batch")
 

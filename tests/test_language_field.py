@@ -1,7 +1,7 @@
 import torch
 
-from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, render_clip, render_features,
-                                            top_weight_samples)
+from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, render_clip, render_clip_head,
+                                            render_features, top_weight_samples)
 
 
 def _field(clip_dim=24):
@@ -30,7 +30,7 @@ def test_rendering_and_gradients_reach_the_language_grid_only():
     pos = torch.rand(4, 6, 3) * 2 - 1
     density_weights = torch.rand(4, 6, 1, requires_grad=True)
     feats = field.grid_features(pos)
-    clip = render_clip(density_weights.detach(), field.clip(feats, torch.full((4, 6, 1), 0.05)))
+    clip = render_clip_head(density_weights.detach(), field.clip_head(feats, torch.full((4, 6, 1), 0.05)))
     dino = render_features(density_weights.detach(), field.dino(feats))
     assert torch.allclose(clip.norm(dim=-1), torch.ones(4), atol=1e-5)
     (clip.sum() + dino.sum()).backward()
@@ -63,3 +63,17 @@ def test_top_weight_samples_can_keep_each_rays_total_weight():
     # A constant feature renders as the whole weight times that feature, as with every sample.
     torch.testing.assert_close(render_features(w, v), render_features(weights, values))
     torch.testing.assert_close(w[0, :, 0] / w[0, :, 0].sum(), torch.tensor([0.5, 0.25]) / 0.75)
+
+
+def test_the_one_pass_renderer_equals_normalise_then_render_with_the_same_gradients():
+    torch.manual_seed(0)
+    raw = (torch.randn(64, 8, 24) * torch.rand(64, 8, 1) * 3).requires_grad_()
+    weights = torch.rand(64, 8, 1)
+    weights[0] = 0.0  # a ray that hit nothing
+    ref = render_clip(weights, torch.nn.functional.normalize(raw, dim=-1))
+    fused = render_clip_head(weights, raw)
+    assert torch.allclose(fused, ref, atol=1e-6)
+    target = torch.randn(64, 24)
+    (g_ref,) = torch.autograd.grad((ref * target).sum(), raw)
+    (g_fused,) = torch.autograd.grad((fused * target).sum(), raw)
+    assert torch.allclose(g_fused, g_ref, atol=1e-5)
