@@ -1,4 +1,9 @@
-"""Keep freed CPU memory in the process's heap, so torch's large temporaries do not page-fault afresh.
+"""Opt-in (``LERFTOGO_KEEP_FREED_MEMORY=1``): keep freed CPU memory in the process's heap, so torch's large
+temporaries do not page-fault afresh. **Off by default: with it on, cpu-fast training of the Tools scene collapsed
+2 times out of 2 (density at the cameras), and trained correctly with it off (5/5/5)**, on the same code. So some
+step of training reads memory it never wrote: fresh ``mmap`` pages are zero, a reused heap block holds old values.
+This setting is the reproducer for that bug (and likely for single-thread training's collapse); use it for
+inference-only processes at your own risk until the bug is found.
 
 torch has no caching allocator on the CPU: each render chunk and each training step allocates its large
 temporaries (tens of MB: samples x hidden units) anew. glibc's malloc serves blocks that large with ``mmap``
@@ -9,7 +14,7 @@ the peak resident memory grew 11 %.
 
 It is glibc's documented ``mallopt``: no ``mmap`` for large blocks (``M_MMAP_MAX`` 0, so they come from the
 heap and are reused) and the heap's free top kept up to ``trim_threshold`` bytes. Elsewhere (macOS, musl) it
-does nothing. Set ``LERFTOGO_SYSTEM_MALLOC=1`` to leave malloc as it is.
+does nothing.
 """
 
 from __future__ import annotations
@@ -26,11 +31,12 @@ _applied = False
 
 
 def keep_freed_memory(trim_threshold: int = 1 << 30) -> bool:
-    """Tell glibc's malloc to serve and keep large blocks in the heap; True when it took effect (now or before)."""
+    """When ``LERFTOGO_KEEP_FREED_MEMORY=1``, tell glibc's malloc to serve and keep large blocks in the heap; True
+    when it took effect (now or before)."""
     global _applied
     if _applied:
         return True
-    if os.environ.get("LERFTOGO_SYSTEM_MALLOC") or not sys.platform.startswith("linux"):
+    if os.environ.get("LERFTOGO_KEEP_FREED_MEMORY") != "1" or not sys.platform.startswith("linux"):
         return False
     try:
         mallopt = ctypes.CDLL(None).mallopt  # glibc's; musl has none

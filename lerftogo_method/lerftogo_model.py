@@ -13,8 +13,8 @@ What differs from Nerfacto, and why:
   then ramped in (:class:`lerftogo_method.schedule.StagedScheduleConfig`);
 * gradient scaling by squared camera distance with a *metric* reference distance;
 * LPIPS is never downloaded (:mod:`lerftogo_method.lazy_lpips`);
-* building the model keeps large freed CPU blocks in the heap (:mod:`lerftogo_method.cpu_memory`): torch
-  allocates each chunk's temporaries anew, and glibc would otherwise page-fault them in afresh every time;
+* with ``LERFTOGO_KEEP_FREED_MEMORY=1`` (off by default: training collapses with it, see
+  :mod:`lerftogo_method.cpu_memory`) building the model keeps large freed CPU blocks in glibc's heap;
 * with a language field, a viewer query box (``object; part``) and a stable ``dino_pca`` colour output
   (:mod:`lerftogo_method.viewer_query`).
 
@@ -203,7 +203,7 @@ class LerfTogoModel(NerfactoModel):
     config: LerfTogoModelConfig
 
     def populate_modules(self) -> None:
-        keep_freed_memory()  # training, ns-export, the viewer and every query render on this process's CPU heap
+        keep_freed_memory()  # opt-in only (LERFTOGO_KEEP_FREED_MEMORY=1): it exposes a read of unwritten memory in training
         cfg = self.config
         cfg.implementation = "torch"  # nerfstudio's torch grids are built, then replaced below
         if cfg.large_heads:

@@ -1,4 +1,5 @@
-"""keep_freed_memory: large blocks freed by torch are reused without page faults (each case in its own process)."""
+"""keep_freed_memory: off by default; when asked for, large blocks freed by torch are reused without page faults
+(each case in its own process)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 _SCRIPT = """
 import resource, sys, torch
 from lerftogo_method.cpu_memory import keep_freed_memory
-print(keep_freed_memory() if sys.argv[1] == "keep" else "-")
+print(keep_freed_memory())
 for _ in range(12):  # 64 MiB blocks; with the heap kept, glibc settles on where they go after about eight
     x = torch.ones(16 << 20); del x
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -22,21 +23,16 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 _PAGES = 5 * (64 << 20) // 4096  # what five fresh 64 MiB blocks cost in 4 KiB page faults
 
 
-def _run(mode: str, **env: str):
+def _run(mode: str, **env: str):  # mode only labels the case
     out = subprocess.run([sys.executable, "-c", _SCRIPT, mode], capture_output=True, text=True, check=True,
-                         env={**os.environ, **env}).stdout.split()
+                         env={**{k: v for k, v in os.environ.items() if k != "LERFTOGO_KEEP_FREED_MEMORY"}, **env}).stdout.split()
     return out[0], int(out[1])
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
-def test_freed_blocks_are_reused_without_page_faults():
-    applied, kept = _run("keep")
-    _, default = _run("default")
-    assert applied == "True"
+def test_freed_blocks_are_reused_without_page_faults_only_when_asked_for():
+    applied, kept = _run("keep", LERFTOGO_KEEP_FREED_MEMORY="1")
+    unset, default = _run("default")
+    assert (applied, unset) == ("True", "False")
     assert default > _PAGES // 2  # glibc's default: every fresh block faults its pages in again
     assert kept < _PAGES // 20, (kept, default)
-
-
-def test_the_environment_can_leave_malloc_alone():
-    applied, _ = _run("keep", LERFTOGO_SYSTEM_MALLOC="1")
-    assert applied == "False"
