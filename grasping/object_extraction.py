@@ -281,9 +281,7 @@ def object_centric_cloud(scene: GraspScene, seed: np.ndarray, config: ObjectExtr
     pts, cols, feats, nrms = [], [], [], []
     views = [scene.render(cam, with_dino=True) for cam in orbit_cameras(seed, config)] + ([top_down] if top_down is not None else [])
     for view in views:
-        m = view.valid & (np.linalg.norm(view.points - seed, axis=-1) <= config.object_crop_radius)
-        if view.depth_spread is not None:  # no single depth (a NeRF's haze): the scene cloud's rule
-            m &= view.depth_spread <= MAX_DEPTH_SPREAD
+        m = single_depth(view) & (np.linalg.norm(view.points - seed, axis=-1) <= config.object_crop_radius)
         if view.dino is None:
             raise ValueError(f"scene {scene.name!r} renders no DINO features; object extraction needs them")
         n, _ = view_normals(view)

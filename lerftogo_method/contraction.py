@@ -34,12 +34,12 @@ def _contract_linf(x: Float[Tensor, "*batch 3"]) -> Float[Tensor, "*batch 3"]:
 
 
 def replace_scene_contractions(module: nn.Module) -> int:
-    """Swap every ``SceneContraction`` attribute (a submodule or a plain reference, as the proposal networks keep
-    it) below ``module`` for a :class:`LinfSceneContraction` of the same order; it has no state, so checkpoints
-    are unchanged. Returns how many distinct contractions were replaced."""
+    """Swap every ``SceneContraction`` submodule below ``module`` (the field and each proposal network register the
+    shared one) for a :class:`LinfSceneContraction` of the same order; it has no state, so checkpoints are
+    unchanged. Returns how many distinct contractions were replaced."""
     replacements = {}
     for parent in list(module.modules()):
-        for name, value in list(vars(parent).items()) + list(parent.named_children()):
+        for name, value in list(parent.named_children()):
             if type(value) is SceneContraction:
                 new = replacements.setdefault(id(value), LinfSceneContraction(order=value.order))
                 setattr(parent, name, new)
