@@ -110,8 +110,8 @@ class BenchConfig:
     default (a pixel budget per view and in all)."""
     judging: JudgingConfig = dataclasses.field(default_factory=JudgingConfig)
     threads: Optional[int] = None
-    """torch CPU threads (default: torch's choice). Not 1 when the run trains: single-thread cpu-fast training
-    collapsed in 4 of 4 Tools runs (density at the cameras), cause not found yet."""
+    """torch CPU threads (default: torch's choice). Training is seeded, but its float sums depend on the thread
+    count: another count trains another (equally valid) model."""
     resume: bool = True
     """Skip scenes whose result was written by an earlier run with the same settings (``--no-resume`` recomputes
     them; captures and trained models made with the same settings are reused either way)."""

@@ -1,9 +1,8 @@
-"""Opt-in (``LERFTOGO_KEEP_FREED_MEMORY=1``): keep freed CPU memory in the process's heap, so torch's large
-temporaries do not page-fault afresh. **Off by default: with it on, cpu-fast training of the Tools scene collapsed
-2 times out of 2 (density at the cameras), and trained correctly with it off (5/5/5)**, on the same code. So some
-step of training reads memory it never wrote: fresh ``mmap`` pages are zero, a reused heap block holds old values.
-This setting is the reproducer for that bug (and likely for single-thread training's collapse); use it for
-inference-only processes at your own risk until the bug is found.
+"""Keep freed CPU memory in the process's heap, so torch's large temporaries do not page-fault afresh (on by
+default; ``LERFTOGO_KEEP_FREED_MEMORY=0`` turns it off). It changes no value: 600 seeded cpu-fast training steps
+gave bit-identical losses and parameters with it on and glibc filling fresh blocks with garbage
+(``MALLOC_PERTURB_=165``) as with it off. (The training collapses once blamed on it were the training's own,
+seed-dependent: see ``LerfTogoModelConfig.background_color`` and :func:`lerftogo_method.mono_depth.oracle_distort`.)
 
 torch has no caching allocator on the CPU: each render chunk and each training step allocates its large
 temporaries (tens of MB: samples x hidden units) anew. glibc's malloc serves blocks that large with ``mmap``
@@ -31,12 +30,12 @@ _applied = False
 
 
 def keep_freed_memory(trim_threshold: int = 1 << 30) -> bool:
-    """When ``LERFTOGO_KEEP_FREED_MEMORY=1``, tell glibc's malloc to serve and keep large blocks in the heap; True
-    when it took effect (now or before)."""
+    """Tell glibc's malloc to serve and keep large blocks in the heap (unless ``LERFTOGO_KEEP_FREED_MEMORY=0``);
+    True when it took effect (now or before)."""
     global _applied
     if _applied:
         return True
-    if os.environ.get("LERFTOGO_KEEP_FREED_MEMORY") != "1" or not sys.platform.startswith("linux"):
+    if os.environ.get("LERFTOGO_KEEP_FREED_MEMORY", "1") == "0" or not sys.platform.startswith("linux"):
         return False
     try:
         mallopt = ctypes.CDLL(None).mallopt  # glibc's; musl has none

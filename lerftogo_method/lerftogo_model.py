@@ -13,8 +13,8 @@ What differs from Nerfacto, and why:
   then ramped in (:class:`lerftogo_method.schedule.StagedScheduleConfig`);
 * gradient scaling by squared camera distance with a *metric* reference distance;
 * LPIPS is never downloaded (:mod:`lerftogo_method.lazy_lpips`);
-* with ``LERFTOGO_KEEP_FREED_MEMORY=1`` (off by default: training collapses with it, see
-  :mod:`lerftogo_method.cpu_memory`) building the model keeps large freed CPU blocks in glibc's heap;
+* building the model keeps large freed CPU blocks in glibc's heap (:mod:`lerftogo_method.cpu_memory`;
+  ``LERFTOGO_KEEP_FREED_MEMORY=0`` turns it off);
 * with a language field, a viewer query box (``object; part``) and a stable ``dino_pca`` colour output
   (:mod:`lerftogo_method.viewer_query`).
 
@@ -170,6 +170,12 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     large_heads: bool = True
     """Widen the density, colour and transient MLPs to 128 (Nerfacto: 64), as the paper does."""
     schedule: StagedScheduleConfig = field(default_factory=StagedScheduleConfig)
+    background_color: Literal["random", "last_sample", "black", "white"] = "random"
+    """Nerfacto's ``last_sample`` lets every ray take its colour from its farthest sample, so a capture's images
+    can be fitted by a "sky box" at the far plane with no surface: on the cpu-fast Tools capture 98 % of the
+    weight lay beyond 1 m when the depth ranking started, which then pulled it to the near plane. A random
+    background makes every ray end on a surface, as every ray of a tabletop capture does (``random`` trains
+    against a fresh colour per ray; renders are composited on black)."""
     depth_ranking_mult: float = 0.2
     """Full weight of the depth-ranking loss (reached at the end of the schedule's ramp)."""
     depth_ranking_margin: float = 1e-4
@@ -203,7 +209,7 @@ class LerfTogoModel(NerfactoModel):
     config: LerfTogoModelConfig
 
     def populate_modules(self) -> None:
-        keep_freed_memory()  # opt-in only (LERFTOGO_KEEP_FREED_MEMORY=1): it exposes a read of unwritten memory in training
+        keep_freed_memory()  # fewer page faults on the CPU; LERFTOGO_KEEP_FREED_MEMORY=0 turns it off
         cfg = self.config
         cfg.implementation = "torch"  # nerfstudio's torch grids are built, then replaced below
         if cfg.large_heads:

@@ -1,5 +1,5 @@
-"""keep_freed_memory: off by default; when asked for, large blocks freed by torch are reused without page faults
-(each case in its own process)."""
+"""keep_freed_memory: on by default, large blocks freed by torch are reused without page faults; off when
+``LERFTOGO_KEEP_FREED_MEMORY=0`` (each case in its own process)."""
 
 from __future__ import annotations
 
@@ -30,9 +30,9 @@ def _run(mode: str, **env: str):  # mode only labels the case
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
-def test_freed_blocks_are_reused_without_page_faults_only_when_asked_for():
-    applied, kept = _run("keep", LERFTOGO_KEEP_FREED_MEMORY="1")
-    unset, default = _run("default")
-    assert (applied, unset) == ("True", "False")
-    assert default > _PAGES // 2  # glibc's default: every fresh block faults its pages in again
-    assert kept < _PAGES // 20, (kept, default)
+def test_freed_blocks_are_reused_without_page_faults_unless_turned_off():
+    applied, kept = _run("default")
+    off, faults = _run("off", LERFTOGO_KEEP_FREED_MEMORY="0")
+    assert (applied, off) == ("True", "False")
+    assert faults > _PAGES // 2  # glibc's default: every fresh block faults its pages in again
+    assert kept < _PAGES // 20, (kept, faults)
