@@ -110,8 +110,8 @@ class BenchConfig:
     default (a pixel budget per view and in all)."""
     judging: JudgingConfig = dataclasses.field(default_factory=JudgingConfig)
     threads: Optional[int] = None
-    """torch CPU threads (default: torch's choice). Training is seeded, but its float sums depend on the thread
-    count: another count trains another (equally valid) model."""
+    """torch CPU threads (default: torch's choice). Another thread count changes float sums, so a training run
+    draws another model; cpu-fast training collapses for some draws (see the README)."""
     resume: bool = True
     """Skip scenes whose result was written by an earlier run with the same settings (``--no-resume`` recomputes
     them; captures and trained models made with the same settings are reused either way)."""

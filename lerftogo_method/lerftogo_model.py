@@ -170,12 +170,6 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     large_heads: bool = True
     """Widen the density, colour and transient MLPs to 128 (Nerfacto: 64), as the paper does."""
     schedule: StagedScheduleConfig = field(default_factory=StagedScheduleConfig)
-    background_color: Literal["random", "last_sample", "black", "white"] = "random"
-    """Nerfacto's ``last_sample`` lets every ray take its colour from its farthest sample, so a capture's images
-    can be fitted by a "sky box" at the far plane with no surface: on the cpu-fast Tools capture 98 % of the
-    weight lay beyond 1 m when the depth ranking started, which then pulled it to the near plane. A random
-    background makes every ray end on a surface, as every ray of a tabletop capture does (``random`` trains
-    against a fresh colour per ray; renders are composited on black)."""
     depth_ranking_mult: float = 0.2
     """Full weight of the depth-ranking loss (reached at the end of the schedule's ramp)."""
     depth_ranking_margin: float = 1e-4

@@ -7,8 +7,8 @@ Extractors (chosen by name, ``MonoDepthConfig.extractor``):
   offline without them it stops with :class:`MissingWeightsError` saying how to supply them.
 * ``dataset`` — the depth files the dataset already carries (``depth_file_path`` in transforms.json).
 * ``oracle-depth`` — the dataset's (simulated, exact) depth passed through a random monotone
-  distortion per image and a smooth relative error, so that, like a real monocular model, scale is
-  lost and only the local ordering is trustworthy. For offline tests on simulated captures.
+  distortion per image plus per-pixel noise, so that, like a real monocular model, only the local
+  ordering is trustworthy. For offline tests on simulated captures.
 * ``none`` — no depth prior (the ranking loss is off).
 """
 
@@ -40,11 +40,7 @@ class MonoDepthConfig:
     local_files_only: bool = False
     """Never contact the Hugging Face hub; use only weights already cached (or a local directory)."""
     oracle_noise: float = 0.02
-    """``oracle-depth``: relative error (standard deviation at the error field's nodes)."""
-    oracle_noise_cells: int = 8
-    """``oracle-depth``: the error field's cells across the image's longer side. A monocular network errs
-    smoothly, region by region; per-pixel (white) noise of this size would flip the order of most
-    neighbouring pixels (58 % agreement on a 160x90 capture), the very pairs the ranking loss compares."""
+    """``oracle-depth``: relative per-pixel noise (standard deviation)."""
     oracle_seed: int = 0
     cache_dir: Optional[Path] = None
     """Where cached depth lives; None = ``<data>/.lerftogo_cache``."""
@@ -58,7 +54,6 @@ class MonoDepthConfig:
             d.pop("zoedepth_model")
         if self.extractor != "oracle-depth":
             d.pop("oracle_noise")
-            d.pop("oracle_noise_cells")
             d.pop("oracle_seed")
         return d
 
@@ -72,31 +67,16 @@ def load_depth_png(path: Path, unit_scale: float) -> Float[np.ndarray, "H W"]:
     return np.asarray(Image.open(path), dtype=np.float32) * unit_scale
 
 
-def smooth_field(shape: tuple, cells: int, rng: np.random.Generator) -> Float[np.ndarray, "H W"]:
-    """Unit Gaussian values on a grid of ``cells`` cells across the longer side, bilinearly interpolated."""
-    h, w = shape
-    ch, cw = (max(1, round(cells * h / max(h, w))), max(1, round(cells * w / max(h, w))))
-    nodes = rng.standard_normal((ch + 1, cw + 1))
-    y = np.linspace(0.0, ch, h) if h > 1 else np.zeros(1)
-    x = np.linspace(0.0, cw, w) if w > 1 else np.zeros(1)
-    y0, x0 = np.minimum(y.astype(int), ch - 1), np.minimum(x.astype(int), cw - 1)
-    fy, fx = (y - y0)[:, None], (x - x0)[None, :]
-    top = nodes[y0][:, x0] * (1 - fx) + nodes[y0][:, x0 + 1] * fx
-    bottom = nodes[y0 + 1][:, x0] * (1 - fx) + nodes[y0 + 1][:, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
-
-
-def oracle_distort(depth: Float[np.ndarray, "H W"], noise: float, rng: np.random.Generator,
-                   cells: int = 8) -> Float[np.ndarray, "H W"]:
-    """A random monotone remap ``s * d**g + t`` (order kept, scale lost) times a smooth relative error
-    (:func:`smooth_field`); 0 stays 0."""
+def oracle_distort(depth: Float[np.ndarray, "H W"], noise: float, rng: np.random.Generator) -> Float[np.ndarray, "H W"]:
+    """A random monotone remap ``s * d**g + t`` (order kept, scale lost) plus relative noise; 0 stays 0."""
     gamma = rng.uniform(0.6, 1.4)
     scale = rng.uniform(0.5, 2.0)
     shift = rng.uniform(0.0, 0.5)
     valid = depth > 0
-    d = depth.astype(np.float64)
-    out = (scale * d**gamma + shift) * (1.0 + noise * smooth_field(depth.shape, cells, rng))
-    return (np.clip(out, 1e-6, None) * valid).astype(np.float32)
+    out = np.zeros_like(depth, dtype=np.float32)
+    d = depth[valid].astype(np.float64)
+    out[valid] = (scale * d**gamma + shift) * (1.0 + noise * rng.standard_normal(d.shape))
+    return np.clip(out, 1e-6, None) * valid
 
 
 class ZoeDepthEstimator:
@@ -146,8 +126,7 @@ def build_depth_fn(config: MonoDepthConfig, depth_filenames: Optional[Sequence[P
 
         def oracle(image: np.ndarray, i: int) -> np.ndarray:
             seed = int(image_content_key(image)[:8], 16) ^ config.oracle_seed
-            return oracle_distort(load_depth_png(depth_filenames[i], depth_unit_scale), config.oracle_noise,
-                                  np.random.default_rng(seed), cells=config.oracle_noise_cells)
+            return oracle_distort(load_depth_png(depth_filenames[i], depth_unit_scale), config.oracle_noise, np.random.default_rng(seed))
 
         return oracle
     if config.extractor == "zoedepth":

@@ -14,13 +14,9 @@ Profiles:
 
 from __future__ import annotations
 
-import random
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
-
-import numpy as np
-import torch
 
 from lerftogo_method.lerftogo_config import lerftogo_cpu_config, lerftogo_paper_config  # before nerfstudio.utils.writer
 from lerftogo_method.run_config import prepare_run
@@ -100,7 +96,6 @@ def train(request: TrainingRequest) -> Path:
     config = trainer_config(request)
     prepare_run(config)  # a damaged dataset or unwritable output raises here, before the run folder exists
     config.save_config()
-    seed_everything(config.machine.seed)
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     try:
@@ -109,14 +104,6 @@ def train(request: TrainingRequest) -> Path:
         writer.EVENT_WRITERS.clear()
         writer.EVENT_STORAGE.clear()
     return config.get_base_dir() / "config.yml"
-
-
-def seed_everything(seed: int) -> None:
-    """Seed Python's, numpy's and torch's generators as ``ns-train`` does (``--machine.seed``), so that a run
-    is repeatable: same data, settings, seed and thread count give the same model."""
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 def find_checkpoint(config_path: Path) -> Optional[Path]:

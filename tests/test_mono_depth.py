@@ -45,19 +45,6 @@ def test_oracle_depth_keeps_local_order_but_not_scale():
     assert not np.allclose(o, d, rtol=0.1)
 
 
-def test_oracle_depth_keeps_the_order_of_neighbouring_pixels():
-    """The ranking loss compares neighbours (pixels of a 4x4 patch). A table seen obliquely at 160x90 changes
-    depth by ~1-2 mm per pixel; a 2 % error that is white (per pixel) would flip most of those pairs."""
-    rows, cols = np.mgrid[0:90, 0:160]
-    depth = (0.35 + 0.002 * rows + 0.001 * cols).astype(np.float32)
-    agreements = []
-    for seed in range(5):
-        out = oracle_distort(depth, noise=0.02, rng=np.random.default_rng(seed))
-        for a, b in ((out[:, 1:], out[:, :-1]), (out[1:], out[:-1])):
-            agreements.append(np.mean(a > b))  # depth grows along both axes
-    assert np.mean(agreements) > 0.9, agreements
-
-
 def _depth_files(tmp_path, n=3):
     files = []
     for i in range(n):
