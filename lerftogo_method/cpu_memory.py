@@ -1,9 +1,7 @@
 """Keep freed CPU memory in the process's heap, so torch's large temporaries do not page-fault afresh (on by
 default; ``LERFTOGO_KEEP_FREED_MEMORY=0`` turns it off). It changes no value: 600 seeded cpu-fast training steps
 gave bit-identical losses and parameters with it on and glibc filling fresh blocks with garbage
-(``MALLOC_PERTURB_=165``) as with it off. The training collapses once blamed on it are the training's own and
-depend on the random draw: cpu-fast Tools collapsed for seeds 0-3 with the setting off (see the README's bench
-section).
+(``MALLOC_PERTURB_=165``) as with it off.
 
 torch has no caching allocator on the CPU: each render chunk and each training step allocates its large
 temporaries (tens of MB: samples x hidden units) anew. glibc's malloc serves blocks that large with ``mmap``
