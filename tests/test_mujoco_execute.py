@@ -82,6 +82,31 @@ def test_mug_handle_grasp_lifts_by_the_handle(mugs, mugs_world):
     assert all(force > 0 for *_, force in contacts)
 
 
+def saucepan_handle_side_grasp(scene) -> GraspPose:
+    """Approach the long handle horizontally from the side and close vertically across it: the jaw carries
+    the pan's weight along its closing axis."""
+    model = scene.models["saucepan"]
+    bar = max(model.part("handle").primitives, key=lambda p: p.pose[0, 3])  # the sloping capsule
+    axis = bar.pose[:3, 2]
+    approach = np.cross([0.0, 0.0, 1.0], axis)
+    return GraspPose(_frame(approach, np.cross(axis, approach)), bar.pose[:3, 3], 2 * bar.size[0], 0.015)
+
+
+def test_a_jaw_closed_vertically_carries_the_weight_only_with_coupled_fingers():
+    """The 2F-85's fingers move as one. Two independent force-capped servos both sit at the force limit, so
+    nothing carries the weight along the closing axis: the pan sinks in the jaws until a finger hits its stop."""
+    pasta = load_scene("pasta")
+    pose = saucepan_handle_side_grasp(pasta)
+    assert abs(pose.rotation[2, 1]) > 0.95  # the closing axis is (nearly) vertical
+    coupled = execute_grasp(pasta, pose.row())
+    assert coupled.lifted and (coupled.object_id, coupled.part) == ("saucepan", "handle"), coupled.reason
+    assert coupled.lift_height > 0.098  # no more than 2 mm of sag for a 0.8 kg pan
+    config = GraspExecutionConfig()
+    config.physics.gripper.coupled_fingers = False
+    independent = execute_grasp(pasta, pose.row(), config)
+    assert independent.lift_height < coupled.lift_height - 0.008, (independent.lift_height, coupled.lift_height)
+
+
 def test_execute_builds_its_own_world(mugs):
     """Without a prebuilt world, execute_grasp builds and settles one (what the CLI's first call does)."""
     outcome = execute_grasp(mugs, mug_handle_grasp(mugs, "white_mug", tilt_deg=0.0).row())

@@ -17,7 +17,8 @@ Why it is built this way:
   (a kinematically teleported palm would slide out of it). Palm and fingers are gravity-compensated,
   like an arm holding its tool.
 - Fingers are two slide joints with position servos whose force saturates at ``grip_force``
-  (the 2F-85 grips with 20-235 N). Each finger is a rigid link with a high-friction pad on its
+  (the 2F-85 grips with 20-235 N), coupled to move as one like the 2F-85's linkage
+  (``GripperPhysics.coupled_fingers``). Each finger is a rigid link with a high-friction pad on its
   inner face; pad contacts are 6-dimensional with torsional friction, which stands in for the
   pad's area (an object pivoting about the jaw axis spins about the contact normal).
 
@@ -70,6 +71,13 @@ class GripperPhysics:
     weld_solref: Tuple[float, float] = (0.008, 1.0)
     """Palm-to-target weld: time constant (s) and damping ratio; stiff but above 2 x timestep."""
     weld_solimp: Tuple[float, float, float, float, float] = (0.95, 0.99, 0.001, 0.5, 2.0)
+    coupled_fingers: bool = True
+    """The fingers move as one, mirrored (an equality constraint between the two slides), as the 2F-85's
+    linkage moves them. With two independent force-capped servos, a jaw closed vertically (a side grasp
+    pinching a handle from above and below) cannot carry the object's weight: both servos sit at the force
+    limit, so the held object and both fingers sink together until the upper finger reaches its stop."""
+    coupling_solref: Tuple[float, float] = (0.004, 1.0)
+    """Finger coupling: time constant (s) and damping ratio, as stiff as the joints' limits."""
 
 
 @dataclass
@@ -290,6 +298,9 @@ def build_mjcf(scene: Scene, config: Optional[MujocoSceneConfig] = None) -> Tupl
                      contype=0.0, conaffinity=0.0, rgba=table_rgba)
     weld = _el("weld", name="palm_weld", body1="gripper_target", body2="palm", relpose=(0, 0, 0, 1, 0, 0, 0),
                solref=g.weld_solref, solimp=g.weld_solimp)
+    # q is each finger's half-opening, so mirrored motion is q_left = q_right
+    coupling = _el("joint", name="finger_coupling", joint1="finger_left", joint2="finger_right", polycoef=(0, 1, 0, 0, 0),
+                   solref=g.coupling_solref) if g.coupled_fingers else ""
     xml = f"""<mujoco model={quoteattr("lerftogo_" + scene.name)}>
   <compiler angle="radian" autolimits="true"/>
   {option}
@@ -314,6 +325,7 @@ def build_mjcf(scene: Scene, config: Optional[MujocoSceneConfig] = None) -> Tupl
   </contact>
   <equality>
     {weld}
+    {coupling}
   </equality>
   <actuator>
     {_finger_actuator(g, "left")}
