@@ -20,7 +20,9 @@ part of setup and is not timed.
 trained model instead. Either way a breakdown of the render follows, each kind ``--render-repeats``
 times (median): geometry only (what ``ns-export`` and the scene cloud need), geometry + DINO, the
 query with the 30-scale search on a ray subsample (the default), the same search on every ray (how it
-was done before), and the viewer's ``object; part`` query with the part conditioned on the object.
+was done before), and the viewer's ``object; part`` query with the part conditioned on the object; then both
+queries again with the scale search reading every sample of a ray instead of its
+``scale_search_samples_per_ray`` heaviest (before that setting existed), and whether the chosen scales agree.
 """
 
 from __future__ import annotations
@@ -100,6 +102,16 @@ def render_breakdown(model, camera, query: str, part: str, repeats: int, device:
     finally:
         model.config.scale_search_rays = search_rays
     out["object_part_s"] = median(lambda: model.render_camera(bundle, RenderRequest(phrases=(query, part), part_of_object=True)))
+    chosen = dict(model.chosen_scales)
+    search_samples = model.config.scale_search_samples_per_ray
+    model.config.scale_search_samples_per_ray = 0  # the search reads every sample the render reads
+    try:
+        out["query_search_all_samples_s"] = median(lambda: model.render_camera(bundle, RenderRequest(phrases=(query,))))
+        out["object_part_search_all_samples_s"] = median(
+            lambda: model.render_camera(bundle, RenderRequest(phrases=(query, part), part_of_object=True)))
+    finally:
+        model.config.scale_search_samples_per_ray = search_samples
+    out["same_scales_as_searching_all_samples"] = float(chosen == dict(model.chosen_scales))
     return out
 
 
@@ -109,6 +121,10 @@ def _breakdown_rows(table, breakdown: Dict[str, float], size: str, query: str, p
     table.add_row(f"render {size} s, {query!r}, {scales} scales searched on a ray subsample", f"{breakdown['query_s']:.2f}")
     table.add_row(f"render {size} s, {query!r}, {scales} scales on every ray (before)", f"{breakdown['query_exhaustive_search_s']:.2f}")
     table.add_row(f"render {size} s, '{query}; {part}' (part on the object)", f"{breakdown['object_part_s']:.2f}")
+    table.add_row(f"render {size} s, {query!r}, search on all samples per ray (before)", f"{breakdown['query_search_all_samples_s']:.2f}")
+    table.add_row(f"render {size} s, '{query}; {part}', search on all samples per ray (before)",
+                  f"{breakdown['object_part_search_all_samples_s']:.2f}")
+    table.add_row("same chosen scales either way", "yes" if breakdown["same_scales_as_searching_all_samples"] else "no")
 
 
 def _loaded_model_main(args) -> None:

@@ -193,6 +193,11 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     scale_search_rays: int = DEFAULT_MAX_SEARCH_POINTS
     """A rendered relevancy searches every scale on an even subsample of this many rays (points, for a
     relevancy at 3D points), then renders the chosen scale on every ray."""
+    scale_search_samples_per_ray: int = 2
+    """A rendered relevancy's scale search reads each ray's this many heaviest samples (0 = all of
+    ``query_samples_per_ray``); the chosen scale is rendered from all of them. The search is 30 scales on the
+    subsample, about three quarters of a query render's language cost, and the heaviest samples are where a
+    ray's relevancy peaks."""
     language_chunk: int = 1 << 13
     """Rays (or points) per batch through the language heads at inference."""
     language_samples_per_ray: int = 8
@@ -481,6 +486,17 @@ class LerfTogoModel(NerfactoModel):
             return out
         scales = list(self.config.query_scales_m)
         embeds = self._encode(list(request.phrases))
+        m = self.config.scale_search_samples_per_ray
+        if m and m < weights.shape[-2]:
+            top = torch.topk(weights[..., 0], m, dim=-1).indices[..., None]
+            search_feats = torch.gather(feats, -2, top.expand(*top.shape[:-1], feats.shape[-1]))
+            search_weights = torch.gather(weights, -2, top)
+
+            def search_fn(embed: Tensor):
+                return self._relevancy_fn(search_feats, search_weights, embed)
+        else:
+            def search_fn(embed: Tensor):
+                return None
         object_region: Optional[Tensor] = None
         for i, phrase in enumerate(request.phrases):
             rel_fn = self._relevancy_fn(feats, weights, embeds[i])
@@ -489,7 +505,8 @@ class LerfTogoModel(NerfactoModel):
                 out[f"relevancy_{i}"] = torch.zeros(h, w, 1, device=self.device)
                 continue
             mask = object_region if conditioned else None
-            result = subsampled_scale_search(rel_fn, len(rays), scales, mask=mask, max_search_points=self.config.scale_search_rays)
+            result = subsampled_scale_search(rel_fn, len(rays), scales, mask=mask, max_search_points=self.config.scale_search_rays,
+                                             search_relevancy_at_scale=search_fn(embeds[i]))
             self.chosen_scales[phrase] = result.scale
             rel = result.relevancy
             if conditioned:

@@ -119,6 +119,7 @@ def subsampled_scale_search(
     scales: Sequence[float],
     mask: Optional[Bool[Tensor, "N"]] = None,
     max_search_points: Optional[int] = DEFAULT_MAX_SEARCH_POINTS,
+    search_relevancy_at_scale: Optional[Callable[[float, Optional[Int[Tensor, "K"]]], Float[Tensor, "*bs"]]] = None,
 ) -> ScaleSearchResult:
     """LERF's scale search with every scale evaluated on a subsample only.
 
@@ -126,11 +127,14 @@ def subsampled_scale_search(
     ``num_points`` when ``index`` is None). The scale whose maximum over the subsample of ``mask``'s points
     is highest wins; the relevancy of every point is then computed at that scale alone, and ``activation``
     is its maximum over all of ``mask``'s points. ``max_search_points=None`` searches on every point.
+    ``search_relevancy_at_scale``, when given, replaces ``relevancy_at_scale`` for the search only (a cheaper
+    approximation, e.g. fewer samples per ray); the chosen scale's relevancy is always ``relevancy_at_scale``'s.
     """
     if len(scales) == 0:
         raise ValueError("scale search needs at least one scale")
     considered, subset = search_subset(num_points, mask, max_search_points)
-    activations = torch.stack([relevancy_at_scale(float(s), subset).reshape(-1).max() for s in scales]).float().cpu()
+    search = search_relevancy_at_scale or relevancy_at_scale
+    activations = torch.stack([search(float(s), subset).reshape(-1).max() for s in scales]).float().cpu()
     best = int(activations.argmax())
     full = relevancy_at_scale(float(scales[best]), None).reshape(-1)
     activation = float(full[considered.to(full.device)].max())

@@ -75,6 +75,28 @@ def test_subsampled_scale_search_agrees_with_the_exhaustive_search_at_a_fraction
         subsampled_scale_search(rel_at, n, scales, mask=torch.zeros(n, dtype=torch.bool))
 
 
+def test_a_search_approximation_picks_the_scale_and_the_exact_relevancy_is_rendered_at_it():
+    from lerftogo_method.relevancy import subsampled_scale_search
+
+    n, scales = 500, [0.05, 0.1, 0.2]
+    peak = {0.05: 0.2, 0.1: 0.9, 0.2: 0.5}
+    calls = []
+
+    def exact(s, index):
+        calls.append(("exact", s, None if index is None else len(index)))
+        return torch.full((n if index is None else len(index),), peak[s])
+
+    def approx(s, index):  # ranks the scales alike, at other values
+        calls.append(("approx", s, None if index is None else len(index)))
+        return torch.full((n if index is None else len(index),), peak[s] - 0.1)
+
+    result = subsampled_scale_search(exact, n, scales, max_search_points=100, search_relevancy_at_scale=approx)
+    assert result.scale == 0.1
+    assert torch.equal(result.relevancy, torch.full((n,), 0.9))  # the exact function's values at the chosen scale
+    assert calls == [("approx", s, 100) for s in scales] + [("exact", 0.1, None)]
+    assert result.per_scale_activation.tolist() == pytest.approx([0.1, 0.8, 0.4])
+
+
 @pytest.mark.parametrize("masked", [False, True])
 def test_the_grasping_stages_table_search_and_the_embedding_search_agree(masked: bool):
     """One scale search: grasping's numpy entry point on a per-scale table and the plugin's on embeddings give the
