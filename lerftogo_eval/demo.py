@@ -95,8 +95,9 @@ def _summary(report: Dict[str, Any], output: Path, wall: float, console: Console
         console.print(f"query '{rec['object']}; {rec['part']}': grasp {rec['selected_index']} of {rec['num_grasps']} "
                       f"executed, {lifted}: {ex['reason']} (touched {touched})")
     if rec["correct_object"] is not None:
+        judged = f"{rec['judged']} grasp" if rec.get("judged") else "no grasp to judge"  # a failed query has none
         console.print(f"judged on the meshes: correct object {'yes' if rec['correct_object'] else 'no'}, correct part "
-                      f"{'yes' if rec['correct_part'] else 'no'} ({rec['judged']} grasp)")
+                      f"{'yes' if rec['correct_part'] else 'no'} ({judged})")
     reused = {"capture": info.get("reused_capture"), "training": info.get("reused_model"),
               "scene cloud": info.get("reused_cloud")}
     stages = {"capture": t.get("capture_s"), "training": t.get("training_s"), "scene load": t.get("scene_setup_s"),

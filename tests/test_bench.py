@@ -283,3 +283,21 @@ def test_a_scene_with_an_empty_cloud_fails_its_queries_and_the_suite_goes_on(tmp
         assert q["funnel"]["stage"] == "coverage" and "collapsed training" in q["funnel"]["detail"]
     assert report["scenes"]["mugs"]["num_cloud_points"] == 0
     assert "EmptySceneCloudError" in log.getvalue()
+
+
+def test_demo_summary_reports_a_query_that_found_no_object(tmp_path: Path) -> None:
+    """A failed query has no judged grasp: the summary says what went wrong instead of raising (a demo run whose
+    trained model put 'blue mug' on the white mug ended in a KeyError)."""
+    from lerftogo_eval.demo import MAIN_VARIANT, _summary
+
+    error = "ObjectNotFoundError: 'blue mug' is not in 'capture': the scene's 'white mug' fits better"
+    report = {
+        "header": {"scenes": ["mugs"], "feature_note": "oracle", "feasibility_points": "scene cloud"},
+        "scenes": {"mugs": {"timings": {"training_s": 150.0}, "model_config": "config.yml", "reused_model": False}},
+        "queries": [{"variant": MAIN_VARIANT, "object": "blue mug", "part": "handle", "correct_object": False,
+                     "correct_part": False, "lifted": None, "error": error, "timings": {"total_s": 20.0}}],
+    }
+    out = io.StringIO()
+    _summary(report, tmp_path, 200.0, Console(file=out, width=400))
+    text = out.getvalue()
+    assert error in text and "correct object no, correct part no (no grasp to judge)" in text
