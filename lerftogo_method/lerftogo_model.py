@@ -195,9 +195,9 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     relevancy at 3D points), then renders the chosen scale on every ray."""
     scale_search_samples_per_ray: int = 2
     """A rendered relevancy's scale search reads each ray's this many heaviest samples (0 = all of
-    ``query_samples_per_ray``); the chosen scale is rendered from all of them. The search is 30 scales on the
-    subsample, about three quarters of a query render's language cost, and the heaviest samples are where a
-    ray's relevancy peaks."""
+    ``query_samples_per_ray``); the chosen scale is rendered from all of them. The search (30 scales x
+    ``scale_search_rays`` rays) made about three quarters of a 256x144 render's CLIP-head evaluations, and a
+    ray's heaviest samples are where its relevancy peaks."""
     language_chunk: int = 1 << 13
     """Rays (or points) per batch through the language heads at inference."""
     language_samples_per_ray: int = 8
