@@ -1,7 +1,10 @@
 """Reconstruction quality of a trained model against a simulated capture's exact ground truth.
 
 Used by the end-to-end test and the ablation benchmark: PSNR of rendered views, and the median
-absolute depth error in metres on the tabletop (table and objects; floor and sky excluded).
+absolute depth error in metres on the tabletop (table and objects; floor and sky excluded) and on the
+objects alone. The simulated table is one flat colour, so no view constrains its depth photometrically: a
+half-transparent table in front of a backdrop renders the same image, and the tabletop error can be large while
+every object (what the grasping stage uses) is right to millimetres.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import torch
 from PIL import Image
 
 from lerftogo_method.dataparser import SCENE_UNITS_PER_METRE
+from robot.sim.renderer import TABLE_INSTANCE_ID
 from robot.hardware.camera import CameraIntrinsics
 
 
@@ -27,6 +31,8 @@ class GeometryMetrics:
     floater_fraction: float
     """Fraction of tabletop pixels rendered more than 5 cm in front of the true surface (floaters)."""
     num_views: int
+    object_depth_median_abs_error_m: float = float("nan")
+    """Median absolute depth error on the objects' pixels only (the table left out)."""
 
 
 def _ray_norms(camera) -> np.ndarray:
@@ -46,6 +52,7 @@ def evaluate_views(pipeline, capture_dir: Path, split: str = "eval", max_views: 
     psnrs: List[float] = []
     errors: List[np.ndarray] = []
     signed: List[np.ndarray] = []
+    object_errors: List[np.ndarray] = []
     model = pipeline.model
     was_training = model.training
     model.eval()
@@ -62,8 +69,11 @@ def evaluate_views(pipeline, capture_dir: Path, split: str = "eval", max_views: 
         pred_dist = outputs["depth"][..., 0].cpu().numpy() / units
         mask = (instance >= 1) & (gt_z > 0)
         errors.append(np.abs(pred_dist - gt_dist)[mask])
+        object_errors.append(np.abs(pred_dist - gt_dist)[mask & (instance > TABLE_INSTANCE_ID)])
         signed.append((pred_dist - gt_dist)[mask])
     model.train(was_training)
     err = np.concatenate(errors)
     floaters = float(np.mean(np.concatenate(signed) < -0.05))
-    return GeometryMetrics(float(np.mean(psnrs)), float(np.median(err)), float(np.mean(err < 0.01)), floaters, len(psnrs))
+    on_objects = np.concatenate(object_errors)
+    return GeometryMetrics(float(np.mean(psnrs)), float(np.median(err)), float(np.mean(err < 0.01)), floaters, len(psnrs),
+                           float(np.median(on_objects)) if len(on_objects) else float("nan"))
