@@ -180,6 +180,12 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     """Scale density/colour gradients by min(1, (d / d0)^2), d = distance to the camera."""
     gradient_scaling_distance: float = 0.15
     """d0 in metres: samples closer than this to a camera get damped gradients."""
+    far_plane_m: Optional[float] = 2.0
+    """Metres from the camera beyond which rays are not sampled (None: Nerfacto's ``far_plane``, in scene
+    units, 1000 by default). A tabletop capture sees its workspace within about a metre. With a far plane
+    hundreds of metres out, the first steps explain every pixel by a far-away "sky" of huge sample
+    intervals; the depth ranking then pulls that density towards the cameras, and most seeds ended in a fog
+    there (Tools, cpu-fast: 441 mm depth error with the far plane at 1000 units, 5 mm at 2 m)."""
     language: LanguageFieldConfig = field(default_factory=LanguageFieldConfig)
     """The language field, built when the datamanager supplies CLIP features (``clip_embed_dim``)."""
     clip_loss_mult: float = 0.1
@@ -222,6 +228,10 @@ class LerfTogoModel(NerfactoModel):
         self.field.direction_encoding = PerRayDirectionEncoding(self.field.direction_encoding)  # no parameters: same checkpoint
         metadata = self.kwargs.get("metadata") or {}
         self.scene_units_per_metre = float(metadata.get(SCENE_UNITS_PER_METRE, 1.0))
+        if cfg.far_plane_m is not None:
+            if cfg.far_plane_m <= 0:
+                raise ValueError(f"far_plane_m must be positive (got {cfg.far_plane_m})")
+            self.collider.far_plane = cfg.far_plane_m * self.scene_units_per_metre
         self.step = 0
         self.clip_embed_dim: Optional[int] = metadata.get(CLIP_EMBED_DIM)
         self.text_encoder: Optional[Callable[[List[str]], Tensor]] = metadata.get(CLIP_TEXT_ENCODER)

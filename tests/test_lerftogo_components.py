@@ -131,6 +131,23 @@ def test_every_scene_contraction_is_the_fast_one_with_the_same_values():
     assert sum(v.numel() for k, v in model.state_dict().items() if "spatial_distortion" in k) == 0  # checkpoints unchanged
 
 
+def test_far_plane_is_metric_and_bounds_every_sample():
+    from nerfstudio.cameras.rays import RayBundle
+
+    model = _tiny_model(far_plane_m=1.5)
+    assert model.collider.far_plane == 3.0  # 1.5 m at 2 scene units per metre
+    assert _tiny_model(far_plane_m=None).collider.far_plane == 1000.0  # Nerfacto's, in scene units
+    with pytest.raises(ValueError, match="far_plane_m"):
+        _tiny_model(far_plane_m=0.0)
+    model.eval()
+    n = 16
+    bundle = RayBundle(origins=torch.zeros(n, 3), directions=torch.nn.functional.normalize(torch.randn(n, 3), dim=-1),
+                       pixel_area=torch.ones(n, 1), camera_indices=torch.zeros(n, 1, dtype=torch.long))
+    bundle = model.collider(bundle)
+    samples, _, _ = model.proposal_sampler(bundle, density_fns=model.density_fns)
+    assert float(samples.frustums.ends.max()) <= 3.0 + 1e-5
+
+
 def test_large_heads_widen_the_mlps():
     small, large = _tiny_model(), _tiny_model(large_heads=True)
     assert large.config.hidden_dim == 128 and small.config.hidden_dim == 64
