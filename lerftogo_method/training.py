@@ -14,9 +14,13 @@ Profiles:
 
 from __future__ import annotations
 
+import random
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
+
+import numpy as np
+import torch
 
 from lerftogo_method.lerftogo_config import lerftogo_cpu_config, lerftogo_paper_config  # before nerfstudio.utils.writer
 from lerftogo_method.run_config import prepare_run
@@ -47,6 +51,8 @@ class TrainingRequest:
     experiment_name: Optional[str] = None
     timestamp: Optional[str] = None
     """A fixed run name (nerfstudio's timestamp); a fresh timestamp otherwise."""
+    seed: Optional[int] = None
+    """Seed of Python's, numpy's and torch's generators (nerfstudio's ``--machine.seed``, 42, otherwise)."""
 
 
 def trainer_config(request: TrainingRequest) -> TrainerConfig:
@@ -79,6 +85,8 @@ def trainer_config(request: TrainingRequest) -> TrainerConfig:
         config.pipeline.model.schedule.language_start = int(request.language_start)
     if request.device is not None:
         config.machine.device_type = request.device  # type: ignore[assignment]
+    if request.seed is not None:
+        config.machine.seed = int(request.seed)
     # One checkpoint, at the end; no evaluation passes (they cost whole-image renders on a CPU).
     config.steps_per_save = config.max_num_iterations
     config.steps_per_eval_batch = 10**9
@@ -91,11 +99,21 @@ def trainer_config(request: TrainingRequest) -> TrainerConfig:
     return config
 
 
+def seed_everything(seed: int) -> None:
+    """Seed Python's, numpy's and torch's generators, as ``ns-train`` does before it builds the trainer: the
+    pixel sampler and the datamanager draw from all three, so an unseeded run trains a different model."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
 def train(request: TrainingRequest) -> Path:
-    """Train and return the run's ``config.yml`` (the checkpoint is saved beside it)."""
+    """Train and return the run's ``config.yml`` (the checkpoint is saved beside it). Seeded with
+    ``machine.seed``, so the same request trains the same model."""
     config = trainer_config(request)
     prepare_run(config)  # a damaged dataset or unwritable output raises here, before the run folder exists
     config.save_config()
+    seed_everything(config.machine.seed)
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     try:

@@ -123,3 +123,24 @@ def test_ns_train_returns_by_itself_with_a_local_viewer(tmp_path: Path):
     assert seen == {"127.0.0.1"}, seen
     assert not _listening(port)
     assert list((tmp_path / "outputs").glob("*/lerftogo-cpu/*/nerfstudio_models/step-*.ckpt"))
+
+
+def test_python_training_is_seeded(tmp_path: Path):
+    """``train()`` seeds as ``ns-train`` does: the same request trains the same weights, another seed others."""
+    import torch
+
+    from lerftogo_method.training import TrainingRequest, find_checkpoint, train
+    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+
+    capture = tmp_path / "mugs"
+    run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=96, height=54, num_frames=8, seed=0, progress=False))
+
+    def weights(name: str, seed=None) -> dict:
+        config = train(TrainingRequest(data=capture, output_dir=tmp_path / name, max_steps=3, rays_per_batch=256,
+                                       clip_extractor=None, dino_extractor=None, timestamp="run", seed=seed))
+        return torch.load(find_checkpoint(config), map_location="cpu", weights_only=False)["pipeline"]
+
+    first, again, other = weights("a"), weights("b"), weights("c", seed=7)
+    assert first.keys() == again.keys()
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert not all(torch.equal(first[k], other[k]) for k in first)
