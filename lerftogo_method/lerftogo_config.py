@@ -28,7 +28,7 @@ from nerfstudio.plugins.types import MethodSpecification
 from lerftogo_method.checkpoint_compat import register_checkpoint_safe_globals
 from lerftogo_method.datamanager import LerfTogoDataManagerConfig
 from lerftogo_method.language_field import LanguageFieldConfig
-from lerftogo_method.lerftogo_model import LerfTogoModelConfig
+from lerftogo_method.lerftogo_model import TABLETOP_FAR_PLANE_M, LerfTogoModelConfig
 from lerftogo_method.mono_depth import MonoDepthConfig
 from lerftogo_method.run_config import LerfTogoTrainerConfig
 from lerftogo_method.schedule import StagedScheduleConfig
@@ -79,6 +79,7 @@ def lerftogo_paper_config() -> LerfTogoTrainerConfig:
             model=LerfTogoModelConfig(
                 eval_num_rays_per_chunk=1 << 15,
                 average_init_density=0.01,
+                far_plane_m=TABLETOP_FAR_PLANE_M,
                 camera_optimizer=CameraOptimizerConfig(mode="SO3xR3"),
             ),
         ),
@@ -111,6 +112,7 @@ def lerftogo_cpu_config() -> LerfTogoTrainerConfig:
             model=LerfTogoModelConfig(
                 eval_num_rays_per_chunk=1 << 12,
                 average_init_density=0.01,
+                far_plane_m=TABLETOP_FAR_PLANE_M,
                 large_heads=False,
                 num_levels=12,
                 max_res=512,

@@ -162,6 +162,13 @@ def replace_hash_encodings(module: nn.Module) -> int:
     return len(replacements)
 
 
+TABLETOP_FAR_PLANE_M = 2.0
+"""The profiles' far plane (m). A tabletop capture sees its workspace within about a metre. With Nerfacto's far
+plane (1000 scene units) the first steps explain every pixel by a far-away "sky" of huge sample intervals; the
+depth ranking then pulls that density towards the cameras, and most seeds ended in a fog there (Tools,
+cpu-fast, seeds 0-3: 4 of 4 collapsed; at 2 m none did)."""
+
+
 @dataclass
 class LerfTogoModelConfig(NerfactoModelConfig):
     _target: Type = field(default_factory=lambda: LerfTogoModel)
@@ -180,12 +187,10 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     """Scale density/colour gradients by min(1, (d / d0)^2), d = distance to the camera."""
     gradient_scaling_distance: float = 0.15
     """d0 in metres: samples closer than this to a camera get damped gradients."""
-    far_plane_m: Optional[float] = 2.0
-    """Metres from the camera beyond which rays are not sampled (None: Nerfacto's ``far_plane``, in scene
-    units, 1000 by default). A tabletop capture sees its workspace within about a metre. With a far plane
-    hundreds of metres out, the first steps explain every pixel by a far-away "sky" of huge sample
-    intervals; the depth ranking then pulls that density towards the cameras, and most seeds ended in a fog
-    there (Tools, cpu-fast: 441 mm depth error with the far plane at 1000 units, 5 mm at 2 m)."""
+    far_plane_m: Optional[float] = None
+    """Metres from the camera beyond which rays are not sampled; None keeps Nerfacto's ``far_plane`` (scene
+    units), which is what a ``config.yml`` written before this setting existed was trained with. Both
+    ``lerftogo`` profiles set :data:`TABLETOP_FAR_PLANE_M`."""
     language: LanguageFieldConfig = field(default_factory=LanguageFieldConfig)
     """The language field, built when the datamanager supplies CLIP features (``clip_embed_dim``)."""
     clip_loss_mult: float = 0.1

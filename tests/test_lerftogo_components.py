@@ -134,9 +134,19 @@ def test_every_scene_contraction_is_the_fast_one_with_the_same_values():
 def test_far_plane_is_metric_and_bounds_every_sample():
     from nerfstudio.cameras.rays import RayBundle
 
+    import yaml
+
+    from lerftogo_method.lerftogo_config import lerftogo_cpu_config, lerftogo_paper_config
+    from lerftogo_method.lerftogo_model import TABLETOP_FAR_PLANE_M, LerfTogoModelConfig
+
     model = _tiny_model(far_plane_m=1.5)
     assert model.collider.far_plane == 3.0  # 1.5 m at 2 scene units per metre
-    assert _tiny_model(far_plane_m=None).collider.far_plane == 1000.0  # Nerfacto's, in scene units
+    assert _tiny_model().collider.far_plane == 1000.0  # unset: Nerfacto's, in scene units
+    assert lerftogo_cpu_config().pipeline.model.far_plane_m == TABLETOP_FAR_PLANE_M
+    assert lerftogo_paper_config().pipeline.model.far_plane_m == TABLETOP_FAR_PLANE_M
+    # A config.yml written before the setting existed loads without it: the model renders as it was trained.
+    text = yaml.dump(LerfTogoModelConfig(far_plane_m=2.0)).replace("far_plane_m: 2.0\n", "")
+    assert "far_plane_m" not in text and yaml.load(text, Loader=yaml.Loader).far_plane_m is None
     with pytest.raises(ValueError, match="far_plane_m"):
         _tiny_model(far_plane_m=0.0)
     model.eval()
