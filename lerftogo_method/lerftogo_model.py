@@ -495,11 +495,13 @@ class LerfTogoModel(NerfactoModel):
                 out["dino"] = dino_image
             if request.dino_pca:
                 out["dino_pca"] = self.dino_pca(dino_image) if len(dino) else torch.zeros(h, w, 3, device=self.device)
-        if not request.phrases or len(rays) == 0:
+        scales = list(self.config.query_scales_m)
+        if not request.phrases or len(rays) == 0:  # nothing hit (e.g. an early model): the same keys, all zeros
             for i, _ in enumerate(request.phrases):
                 out[f"relevancy_{i}"] = torch.zeros(h, w, 1, device=self.device)
+                if request.per_scale:
+                    out[f"relevancy_scales_{i}"] = torch.zeros(h, w, len(scales), device=self.device)
             return out
-        scales = list(self.config.query_scales_m)
         embeds = self._encode(list(request.phrases))
         m = self.config.scale_search_samples_per_ray
         if m and m < weights.shape[-2]:

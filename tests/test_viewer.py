@@ -193,6 +193,20 @@ def test_renders_compute_language_only_when_asked_and_only_where_asked():
         assert set(model.get_outputs_for_camera(camera)) == {"rgb", "accumulation", "depth", "relevancy_0", "relevancy_1"}
 
 
+def test_a_view_where_no_ray_hits_returns_the_same_keys_as_zeros():
+    """An early model (or a view of empty space) hits nothing: callers still get every key they asked for."""
+    from lerftogo_method.lerftogo_model import RenderRequest
+
+    model = _untrained_model(16)
+    model.eval()
+    bundle = _camera().generate_rays(camera_indices=0, keep_shape=True)
+    with torch.no_grad():
+        out = model.render_camera(bundle, RenderRequest(phrases=("blue mug",), per_scale=True, min_accumulation=2.0))
+    assert set(out) == {"rgb", "accumulation", "depth", "relevancy_0", "relevancy_scales_0"}
+    assert out["relevancy_scales_0"].shape == (16, 24, len(model.config.query_scales_m))
+    assert not bool(out["relevancy_scales_0"].any()) and not bool(out["relevancy_0"].any())
+
+
 def test_per_ray_direction_encoding_changes_no_value():
     """Inference encodes each ray's view direction once; the render is the one of a per-sample encoding."""
     model = _untrained_model(None)
