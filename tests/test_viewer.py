@@ -2,7 +2,7 @@
 
 Fast tests: query parsing, the stable PCA, the object region of a conditional part query, and the query
 elements and inference renders of an untrained model with a fake text encoder. Slow tests share one tiny
-model (12 frames of 96x54, 30 steps of 256 rays, language from step 0; ~20 s): ``ns-viewer`` serves it
+model (12 frames of 96x54, 80 steps of 256 rays, language from step 0; ~25 s): ``ns-viewer`` serves it
 on 127.0.0.1 and sends our query box to a websocket client, answers *Run query* with "running…" within
 a second while a full-resolution frame is being rendered, and is stopped with every process it started;
 one query runs through the button's callback on the model loaded as ``ns-viewer`` loads it. On the
@@ -229,14 +229,17 @@ def test_per_ray_direction_encoding_changes_no_value():
 # -- slow: a tiny trained model -------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def tiny_trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """config.yml of lerftogo-cpu (oracle features) trained 30 steps of 256 rays on 12 frames of 96x54."""
+    """config.yml of lerftogo-cpu (oracle features) trained 80 steps of 256 rays on 12 frames of 96x54.
+
+    Not fewer: inside the 2 m far plane the field starts empty, and at 30 steps no ray reaches the 0.05
+    accumulation a relevancy render needs (max 0.017 measured; at 60 steps every ray does)."""
     from lerftogo_method.training import TrainingRequest, train
     from robot.sim.capture import SimCaptureConfig, run_sim_capture
 
     root = tmp_path_factory.mktemp("viewer")
     capture = root / "mugs"
     run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=96, height=54, num_frames=12, seed=0, progress=False))
-    return train(TrainingRequest(data=capture, output_dir=root / "outputs", max_steps=30, rays_per_batch=256,
+    return train(TrainingRequest(data=capture, output_dir=root / "outputs", max_steps=80, rays_per_batch=256,
                                  language_start=0, timestamp="run"))
 
 
