@@ -13,6 +13,9 @@
    the other foreground regions that look clearly different from the seed's. A fixed distance either cuts an
    object's parts off (a flower's stem, a glass's stem and base: DINO tells parts apart too) or lets the fill
    leak into a neighbour; "more like this object than like anything else here" does neither.
+5. Add the thin parts the fill missed because a trained field's DINO blurred them into the table
+   (:mod:`grasping.thin_parts`): the cloud's points that are not the table by height, colour or DINO and
+   join the mask, unless their DINO says they are another object.
 
 All distances are metres in the world frame. When the object is absent (:func:`seed_search`: the best
 activation is below ``min_relevancy``, or another of the scene's objects fits its best point better)
@@ -39,6 +42,7 @@ from robot.hardware.camera import CameraIntrinsics
 from robot.hardware.transforms import look_at_opencv
 from grasping.point_cloud import voxel_downsample
 from grasping.scene import MAX_DEPTH_SPREAD, GraspScene, PointRelevancy, SceneView, VirtualCamera
+from grasping.thin_parts import TableAppearance, ThinPartCompletionConfig
 from grasping.view_normals import view_normals
 
 __all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "competing_phrases", "extract_objects",
@@ -95,6 +99,9 @@ class ObjectExtractionConfig:
     still be the same object's: parts differ, objects differ more, the table most."""
     min_competitor_pixels: int = 20
     """Foreground regions of the top-down view smaller than this are noise, not objects to tell apart."""
+    thin_parts: ThinPartCompletionConfig = field(default_factory=ThinPartCompletionConfig)
+    """After the fill: the non-table points joined to the mask (a trained field's DINO blurs thin parts into the
+    table; :mod:`grasping.thin_parts`)."""
 
 
 @dataclass
@@ -116,6 +123,8 @@ class ExtractedObject:
     cloud_normals: Float[np.ndarray, "K 3"]
     """Unit normals of the object-centric cloud from the views' depth (zero where a view had none)."""
     mask: Bool[np.ndarray, "K"]
+    fill_mask: Bool[np.ndarray, "K"]
+    """The DINO fill's own mask, before the thin-part completion added to it (``mask`` holds it)."""
     top_down: SceneView
     foreground: Bool[np.ndarray, "H W"]
     object_relevancy: Float[np.ndarray, "H W"]
@@ -233,8 +242,10 @@ def _instance_seeds(relevancy: np.ndarray, fg: np.ndarray, config: ObjectExtract
 
 
 def _competitors(view: SceneView, fg: np.ndarray, pix: int, project, reference: np.ndarray,
-                 config: ObjectExtractionConfig) -> Tuple[np.ndarray, Optional[float]]:
-    """What the object must look less like than its seed, and how far its own parts may look from the seed.
+                 config: ObjectExtractionConfig) -> Tuple[np.ndarray, int, Bool[np.ndarray, "R"], Optional[float]]:
+    """What the object must look less like than its seed, how many of those are the table (0 or 1, first), which of
+    the others are solid (most of their pixels have a single depth: an object, not a haze or the unseen floor past
+    the table's edge), and how far its own parts may look from the seed.
 
     The competitors are the projected median features of the top-down view's background (the table) and of each other
     foreground region farther from ``reference`` than the cap. The cap is ``same_object_fraction`` of the
@@ -243,9 +254,10 @@ def _competitors(view: SceneView, fg: np.ndarray, pix: int, project, reference: 
     than that may be a part of the same object that the view shows apart: a handle beyond a gap, a plug at the end
     of its cable). None when the view has no background (the fill's own threshold then applies)."""
     valid = view.valid
-    out = []
+    out, solid = [], []
     cap = None
     bg = valid & ~fg
+    single = single_depth(view)
     if bg.any():
         background = np.median(project(view.dino[bg]), axis=0)
         out.append(background)
@@ -259,7 +271,8 @@ def _competitors(view: SceneView, fg: np.ndarray, pix: int, project, reference: 
         med = np.median(project(view.dino[sel]), axis=0)
         if cap is None or np.linalg.norm(med - reference.reshape(-1)) > cap:
             out.append(med)
-    return (np.stack(out) if out else np.zeros((0, reference.size), np.float32)), cap
+            solid.append(bool(single[sel].mean() >= 0.5))
+    return (np.stack(out) if out else np.zeros((0, reference.size), np.float32)), int(bg.any()), np.array(solid, bool), cap
 
 
 def _seed_dino(dino: np.ndarray, fg: np.ndarray, pix: int) -> np.ndarray:
@@ -337,20 +350,23 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
         t_orbit = time.perf_counter() - t1
         project = lambda f: projection.project(f, num_components=cfg.fill_components)  # noqa: E731
         reference = project(_seed_dino(view.dino, fg, pix))
-        competitors, cap = _competitors(view, fg, pix, project, reference, cfg)
+        competitors, n_table, solid, cap = _competitors(view, fg, pix, project, reference, cfg)
         fill_cfg = cfg.flood_fill if cap is None else replace(cfg.flood_fill, threshold=cap, relative_threshold=False)
         fill = fill_cfg.setup(points, dino, projection=project)
         # The reference is the seed pixel's own DINO in the top-down render (median of its foreground 3x3
         # neighbourhood): the cloud point nearest the seed may be an off-surface rim point of a NeRF, or the
         # table beside a thin, low part.
         idx = fill.fill(seed, reference=reference, competitors=competitors)
-        mask = np.zeros(len(points), dtype=bool)
-        mask[idx] = True
+        fill_mask = np.zeros(len(points), dtype=bool)
+        fill_mask[idx] = True
+        table = TableAppearance.from_view(view, fg, project, cfg.thin_parts)
+        mask = cfg.thin_parts.setup().complete(points, colors, fill.features, fill_mask, reference, table,
+                                               competitors[n_table:][solid], fill_cfg.radius)
         t_fill = time.perf_counter() - t1 - t_orbit
         results.append(ExtractedObject(
             phrase=phrase, points=points[mask], colors=colors[mask], dino=dino[mask], seed=seed, seed_relevancy=value,
             scale=search.scale, instance_rank=rank, cloud_points=points, cloud_colors=colors, cloud_normals=normals, mask=mask,
-            top_down=view,
+            fill_mask=fill_mask, top_down=view,
             foreground=fg, object_relevancy=rel_img, projection=projection,
             timings={"top_down_render_s": t_render, "foreground_and_seed_s": t_fg, "orbit_render_s": t_orbit,
                      "flood_fill_s": t_fill}))

@@ -60,7 +60,19 @@ from robot.hardware.gripper import DEFAULT_GRIPPER, ParallelGripper
 from robot.hardware.mount import DEFAULT_MOUNT, ArmMount
 from robot.hardware.protocol import DEFAULT_PROTOCOL, GraspProtocol
 
-__all__ = ["AntipodalConfig", "AntipodalProposals", "AntipodalProposer"]
+__all__ = ["AntipodalConfig", "AntipodalProposals", "AntipodalProposer", "table_band"]
+
+
+def table_band(heights: Float[np.ndarray, "N"], least: float, noise_factor: float, most: float) -> float:
+    """Height (m) above the table plane under which points are the table, from their ``heights`` above it: the
+    robust spread (1.4826 MAD) of the points within 1 cm of the plane times ``noise_factor``, within
+    [``least``, ``most``]; ``least`` when fewer than 50 points are that close (nothing to measure the noise on)."""
+    z = np.asarray(heights, dtype=np.float64)
+    near = z[np.abs(z) < 0.01]
+    if len(near) < 50:
+        return float(least)
+    spread = 1.4826 * float(np.median(np.abs(near - np.median(near))))
+    return float(np.clip(noise_factor * spread, least, most))
 
 
 @dataclass
@@ -190,12 +202,7 @@ class AntipodalProposer:
     def table_band(self, points: np.ndarray, up: np.ndarray, h: float) -> float:
         """Height above the table plane under which points are the table (at least ``table_band``)."""
         cfg = self.config
-        z = points @ up - h
-        near = z[np.abs(z) < 0.01]
-        if len(near) < 50:
-            return cfg.table_band
-        spread = 1.4826 * float(np.median(np.abs(near - np.median(near))))
-        return float(np.clip(cfg.table_noise_factor * spread, cfg.table_band, cfg.max_table_band))
+        return table_band(points @ up - h, cfg.table_band, cfg.table_noise_factor, cfg.max_table_band)
 
     # -- frames ----------------------------------------------------------------------------------
     def _orientations(self, major: np.ndarray, seed_pt: np.ndarray, up: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,146 @@
+"""Thin-part completion: the parts of an object that the DINO flood fill misses on a trained field.
+
+A rendered DINO field blurs a part a few millimetres thin into the table behind it: DINO's stride-8 patches mix
+the two, and the field learns the mix. On the cpu-fast NeRF of the paper's Fragile scene a camera strap's rendered
+DINO lies 0.8 from the table's and 2.9 from the camera body's (the table's own pixels spread 0.14 about their
+median), so the fill, which keeps only what looks more like the seed than like the table, leaves the strap, the
+sunglasses' earhooks, a rose's stem and a power strip's cable out, and with them the very part the query asks for.
+The ground-truth field's DINO keeps them (strap 1.7 from the body, 6.0 from the table).
+
+Geometry and colour still tell a thin part from the table. The completion adds to the mask every point of the
+object-centric cloud that
+
+* is **not the table**: above the table's noise band (:func:`grasping.proposals.antipodal.table_band`), or coloured
+  unlike the top-down view's table pixels, or with DINO unlike theirs (beyond what the table's own pixels spread:
+  ``table_quantile`` of their distances);
+* does not look like **another object**: a thin part's DINO is a mix of the table's and its object's, so a point
+  whose DINO is unlike the table's is kept only where it lies nearer the mixes of the table and the seed than the
+  mixes of the table and any other object (the top-down view's other solid foreground regions); a point whose DINO
+  looks like the table's says nothing about which object it is on, and is kept on geometry alone;
+* is **joined to the mask** through such points, by steps of at most the flood fill's radius.
+
+So a strap stays with its camera, and a neighbour's body never joins: it looks like itself. Exact geometry (a
+ground-truth scene, whose DINO has no such blur) changes little: its thin parts are already in the DINO mask.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+from jaxtyping import Bool, Float
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from grasping.proposals.antipodal import AntipodalConfig, table_band
+
+if TYPE_CHECKING:
+    from grasping.scene import SceneView
+
+__all__ = ["TableAppearance", "ThinPartCompletion", "ThinPartCompletionConfig"]
+
+
+@dataclass
+class TableAppearance:
+    """How the table looks in the top-down view: projected DINO and colour of its background pixels that lie on the
+    table plane (within its noise band: the view may reach past the table's edge, onto a floor or a haze that are
+    not the table and can look like any object)."""
+
+    dino: Float[np.ndarray, "T K"]
+    rgb: Float[np.ndarray, "T 3"]
+
+    @classmethod
+    def from_view(cls, view: SceneView, foreground: Bool[np.ndarray, "H W"], project: Callable[[np.ndarray], np.ndarray],
+                  config: "ThinPartCompletionConfig") -> "TableAppearance":
+        background = view.valid & ~foreground
+        heights = view.points @ np.asarray(config.up, dtype=np.float64) - config.table_height
+        band = table_band(heights[background], AntipodalConfig.table_band, AntipodalConfig.table_noise_factor,
+                          AntipodalConfig.max_table_band)
+        on = background & (np.abs(heights) <= band)
+        return cls(project(view.dino[on]) if on.any() else np.zeros((0, 1), np.float32), view.rgb[on])
+
+
+@dataclass
+class ThinPartCompletionConfig:
+    """Settings of :class:`ThinPartCompletion`; ``setup()`` builds it."""
+
+    _target: type = field(default_factory=lambda: ThinPartCompletion)
+    enabled: bool = True
+    table_quantile: float = 0.99
+    """A point's DINO (colour) is unlike the table's when it lies farther from the table pixels' median than this
+    quantile of their own distances to it. A median and a quantile, not the nearest table pixel: the table pixels
+    hold the thin parts themselves (the top-down foreground leaves them out for the same blur)."""
+    table_height: float = AntipodalConfig.table_height
+    up: tuple = AntipodalConfig.up
+
+    def setup(self) -> "ThinPartCompletion":
+        return self._target(self)
+
+
+def _beyond(values: Float[np.ndarray, "N D"], table: Float[np.ndarray, "T D"], quantile: float) -> Bool[np.ndarray, "N"]:
+    """``values`` farther from the median of ``table`` than its ``quantile`` of the table's own distances to it."""
+    centre = np.median(table, axis=0)
+    spread = float(np.quantile(np.linalg.norm(table - centre, axis=1), quantile))
+    return np.linalg.norm(values - centre, axis=1) > spread
+
+
+def _segment_distance(values: Float[np.ndarray, "N K"], a: Float[np.ndarray, "K"], b: Float[np.ndarray, "K"]) -> Float[np.ndarray, "N"]:
+    """Distance of each row of ``values`` to the segment from ``a`` to ``b`` (the mixes of the two)."""
+    ab = b - a
+    t = np.clip((values - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(values - (a + t[:, None] * ab), axis=1)
+
+
+class ThinPartCompletion:
+    """Grow an object mask over the cloud's non-table points joined to it (see the module docstring)."""
+
+    def __init__(self, config: ThinPartCompletionConfig) -> None:
+        self.config = config
+
+    def not_table(self, points: Float[np.ndarray, "N 3"], colors: Float[np.ndarray, "N 3"],
+                  features: Float[np.ndarray, "N K"], table: TableAppearance) -> Bool[np.ndarray, "N"]:
+        """Points that are not the table by height, colour or DINO."""
+        cfg = self.config
+        up = np.asarray(cfg.up, dtype=np.float64)
+        heights = np.asarray(points, dtype=np.float64) @ up - cfg.table_height
+        out = heights > table_band(heights, AntipodalConfig.table_band, AntipodalConfig.table_noise_factor,
+                                   AntipodalConfig.max_table_band)
+        if len(table.dino) >= 2 and table.dino.shape[1] == features.shape[1]:
+            out |= _beyond(features, table.dino, cfg.table_quantile)
+        if len(table.rgb) >= 2:
+            out |= _beyond(np.asarray(colors, dtype=np.float64), np.asarray(table.rgb, dtype=np.float64), cfg.table_quantile)
+        return out
+
+    def complete(self, points: Float[np.ndarray, "N 3"], colors: Float[np.ndarray, "N 3"],
+                 features: Float[np.ndarray, "N K"], mask: Bool[np.ndarray, "N"], reference: Float[np.ndarray, "K"],
+                 table: TableAppearance, others: Float[np.ndarray, "O K"], radius: float) -> Bool[np.ndarray, "N"]:
+        """``mask`` with the non-table points joined to it within ``radius`` steps (never fewer points).
+
+        ``features`` are the cloud's projected DINO (the fill's projection), ``reference`` the seed's, ``others`` the
+        projected median DINO of the other objects the top-down view shows."""
+        mask = np.asarray(mask, dtype=bool)
+        if not self.config.enabled or not mask.any() or len(points) < 2:
+            return mask
+        features = np.asarray(features, dtype=np.float32)
+        candidate = self.not_table(points, colors, features, table) & ~mask
+        others = np.asarray(others, dtype=np.float32).reshape(-1, features.shape[1])
+        if len(others) and len(table.dino) and table.dino.shape[1] == features.shape[1]:
+            # a thin part's DINO is a mix of the table's and its object's: it lies near the segment between the two
+            centre = np.median(table.dino, axis=0)
+            d_ref = _segment_distance(features, centre, np.asarray(reference, np.float32).reshape(-1))
+            d_other = np.min([_segment_distance(features, centre, o) for o in others], axis=0)
+            distinct = _beyond(features, table.dino, self.config.table_quantile)
+            candidate &= ~(distinct & (d_other < d_ref))
+        nodes = np.flatnonzero(mask | candidate)
+        pairs = cKDTree(points[nodes]).query_pairs(radius, output_type="ndarray")
+        if len(pairs) == 0:
+            return mask
+        n = len(nodes)
+        graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
+        _, labels = connected_components(graph, directed=False)
+        seeded = np.unique(labels[mask[nodes]])
+        out = mask.copy()
+        out[nodes[np.isin(labels, seeded)]] = True
+        return out
