@@ -19,8 +19,11 @@ object-centric cloud that
   looks like the table's says nothing about which object it is on, and is kept on geometry alone;
 * is **joined to the mask** through such points, by steps of at most the flood fill's radius.
 
-So a strap stays with its camera, and a neighbour's body never joins: it looks like itself. Exact geometry (a
-ground-truth scene, whose DINO has no such blur) changes little: its thin parts are already in the DINO mask.
+So a strap stays with its camera (on that NeRF 8 % of the strap's cloud points were in the fill's mask, 77 % after
+the completion), and a neighbour's body never joins: it looks like itself. It joins only what the cloud links: a
+cable lower than the table's band and coloured like the table, or an earhook whose link to the frame the views did
+not reconstruct, stays out. Exact geometry (a ground-truth scene, whose DINO has no such blur) changes nothing that
+the benchmark sees: its thin parts are already in the DINO mask.
 """
 
 from __future__ import annotations
