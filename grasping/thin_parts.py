@@ -33,10 +33,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 from jaxtyping import Bool, Float
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
-
+from grasping.flood_fill import _component_graph
 from grasping.proposals.antipodal import AntipodalConfig, table_band
 
 if TYPE_CHECKING:
@@ -59,9 +56,7 @@ class TableAppearance:
                   config: "ThinPartCompletionConfig") -> "TableAppearance":
         background = view.valid & ~foreground
         heights = view.points @ np.asarray(config.up, dtype=np.float64) - config.table_height
-        band = table_band(heights[background], AntipodalConfig.table_band, AntipodalConfig.table_noise_factor,
-                          AntipodalConfig.max_table_band)
-        on = background & (np.abs(heights) <= band)
+        on = background & (np.abs(heights) <= _sampler_band(heights[background]))
         return cls(project(view.dino[on]) if on.any() else np.zeros((0, 1), np.float32), view.rgb[on])
 
 
@@ -80,6 +75,12 @@ class ThinPartCompletionConfig:
 
     def setup(self) -> "ThinPartCompletion":
         return self._target(self)
+
+
+def _sampler_band(heights: Float[np.ndarray, "N"]) -> float:
+    """The antipodal sampler's table band over these heights: the completion calls "table" what the sampler does."""
+    return table_band(heights, AntipodalConfig.table_band, AntipodalConfig.table_noise_factor,
+                      AntipodalConfig.max_table_band)
 
 
 def _beyond(values: Float[np.ndarray, "N D"], table: Float[np.ndarray, "T D"], quantile: float) -> Bool[np.ndarray, "N"]:
@@ -105,16 +106,24 @@ class ThinPartCompletion:
     def not_table(self, points: Float[np.ndarray, "N 3"], colors: Float[np.ndarray, "N 3"],
                   features: Float[np.ndarray, "N K"], table: TableAppearance) -> Bool[np.ndarray, "N"]:
         """Points that are not the table by height, colour or DINO."""
+        return self._not_table(points, colors, features, table)[0]
+
+    def _not_table(self, points: Float[np.ndarray, "N 3"], colors: Float[np.ndarray, "N 3"],
+                   features: Float[np.ndarray, "N K"], table: TableAppearance
+                   ) -> tuple[Bool[np.ndarray, "N"], Bool[np.ndarray, "N"] | None]:
+        """:meth:`not_table`, and which points have DINO unlike the table's (None when the table has no DINO to
+        compare with)."""
         cfg = self.config
         up = np.asarray(cfg.up, dtype=np.float64)
         heights = np.asarray(points, dtype=np.float64) @ up - cfg.table_height
-        out = heights > table_band(heights, AntipodalConfig.table_band, AntipodalConfig.table_noise_factor,
-                                   AntipodalConfig.max_table_band)
+        out = heights > _sampler_band(heights)
+        distinct = None
         if len(table.dino) >= 2 and table.dino.shape[1] == features.shape[1]:
-            out |= _beyond(features, table.dino, cfg.table_quantile)
+            distinct = _beyond(features, table.dino, cfg.table_quantile)
+            out |= distinct
         if len(table.rgb) >= 2:
             out |= _beyond(np.asarray(colors, dtype=np.float64), np.asarray(table.rgb, dtype=np.float64), cfg.table_quantile)
-        return out
+        return out, distinct
 
     def complete(self, points: Float[np.ndarray, "N 3"], colors: Float[np.ndarray, "N 3"],
                  features: Float[np.ndarray, "N K"], mask: Bool[np.ndarray, "N"], reference: Float[np.ndarray, "K"],
@@ -127,23 +136,16 @@ class ThinPartCompletion:
         if not self.config.enabled or not mask.any() or len(points) < 2:
             return mask
         features = np.asarray(features, dtype=np.float32)
-        candidate = self.not_table(points, colors, features, table) & ~mask
+        not_table, distinct = self._not_table(points, colors, features, table)
+        candidate = not_table & ~mask
         others = np.asarray(others, dtype=np.float32).reshape(-1, features.shape[1])
-        if len(others) and len(table.dino) and table.dino.shape[1] == features.shape[1]:
+        if len(others) and distinct is not None:
             # a thin part's DINO is a mix of the table's and its object's: it lies near the segment between the two
             centre = np.median(table.dino, axis=0)
             d_ref = _segment_distance(features, centre, np.asarray(reference, np.float32).reshape(-1))
             d_other = np.min([_segment_distance(features, centre, o) for o in others], axis=0)
-            distinct = _beyond(features, table.dino, self.config.table_quantile)
             candidate &= ~(distinct & (d_other < d_ref))
         nodes = np.flatnonzero(mask | candidate)
-        pairs = cKDTree(points[nodes]).query_pairs(radius, output_type="ndarray")
-        if len(pairs) == 0:
-            return mask
-        n = len(nodes)
-        graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
-        _, labels = connected_components(graph, directed=False)
-        seeded = np.unique(labels[mask[nodes]])
         out = mask.copy()
-        out[nodes[np.isin(labels, seeded)]] = True
+        out[nodes[_component_graph(np.asarray(points)[nodes], np.flatnonzero(mask[nodes]), radius)]] = True
         return out
