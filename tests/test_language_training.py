@@ -12,7 +12,7 @@ import pytest
 import torch
 
 
-def _datamanager(capture: Path, rays: int = 256, language_rays: Optional[int] = None):
+def _datamanager(capture: Path, rays: int = 256, language_rays: Optional[int] = None, crop_sampling: Optional[str] = None):
     from lerftogo_method.lerftogo_config import lerftogo_cpu_config  # before nerfstudio.utils.writer (import cycle)
 
     config = lerftogo_cpu_config()
@@ -20,6 +20,8 @@ def _datamanager(capture: Path, rays: int = 256, language_rays: Optional[int] = 
     dm_config.data = capture
     dm_config.train_num_rays_per_batch = rays
     dm_config.language_rays_per_batch = language_rays
+    if crop_sampling is not None:
+        dm_config.crop_size_sampling = crop_sampling
     return config, dm_config.setup(device="cpu", test_mode="val")
 
 
@@ -159,3 +161,28 @@ def test_language_ray_count_must_be_positive():
 
     with pytest.raises(ValueError, match="language_rays_per_batch"):
         LerfTogoDataManagerConfig(language_rays_per_batch=0).setup(device="cpu")
+
+
+@pytest.mark.parametrize("sampling", ["uniform", "log-uniform"])
+def test_crop_sizes_follow_the_sampling(mugs_capture: Path, sampling):
+    """``uniform`` draws crop sides evenly in pixels (median at the range's middle); ``log-uniform`` evenly in
+    log size (median at the geometric mean), so small crops, where parts differ, get more rays."""
+    torch.set_num_threads(1)
+    _, dm = _datamanager(mugs_capture, crop_sampling=sampling)
+    n = 20000
+    g = torch.Generator().manual_seed(0)
+    h, w = dm.clip_geometry.height, dm.clip_geometry.width
+    indices = torch.stack([torch.zeros(n, dtype=torch.long), torch.randint(0, h, (n,), generator=g),
+                           torch.randint(0, w, (n,), generator=g)], dim=1)
+    crop = dm.language_targets(indices)["clip_crop_angle"][:, 0] * float(dm.train_dataset.cameras.fy[0])
+    lo, hi = dm.crop_range_px
+    assert float(crop.min()) >= lo - 1e-3 and float(crop.max()) <= hi + 1e-3
+    expected = (lo + hi) / 2 if sampling == "uniform" else (lo * hi) ** 0.5
+    assert abs(float(crop.median()) - expected) < 0.03 * (hi - lo), (float(crop.median()), expected, lo, hi)
+
+
+def test_crop_size_sampling_must_be_known():
+    from lerftogo_method.datamanager import LerfTogoDataManagerConfig
+
+    with pytest.raises(ValueError, match="crop_size_sampling"):
+        LerfTogoDataManagerConfig(crop_size_sampling="linear").setup(device="cpu")  # type: ignore[arg-type]
