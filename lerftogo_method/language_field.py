@@ -42,6 +42,10 @@ class LanguageFieldConfig:
     dino_hidden_dim: int = 256
     dino_num_layers: int = 2
     dino_dim: int = 128
+    dino_grid: bool = False
+    """Give the DINO head a hash grid of its own (same sizes) instead of sharing the CLIP head's (LERF shares one).
+    Shared, the two losses pull the same table rows: a heavier CLIP loss fits the small crops and costs the DINO
+    detail the object masks are cut from."""
 
 
 class LanguageField(nn.Module):
@@ -53,22 +57,41 @@ class LanguageField(nn.Module):
         self.register_buffer("aabb", aabb.clone())
         self.spatial_distortion = spatial_distortion
         self.encoding = HashEncoding(config.num_levels, config.min_res, config.max_res, config.log2_hashmap_size, config.features_per_level)
+        self.dino_encoding = HashEncoding(config.num_levels, config.min_res, config.max_res, config.log2_hashmap_size,
+                                          config.features_per_level) if config.dino_grid else None
         grid_dim = self.encoding.get_out_dim()
         self.clip_net = MLP(grid_dim + 1, config.clip_num_layers, config.clip_hidden_dim, out_dim=clip_dim,
                             activation=nn.ReLU(), implementation="torch")
         self.dino_net = MLP(grid_dim, config.dino_num_layers, config.dino_hidden_dim, out_dim=config.dino_dim,
                             activation=nn.ReLU(), implementation="torch")
 
+    @property
+    def grid_dim(self) -> int:
+        """Width of :meth:`grid_features` (both grids' features side by side with ``dino_grid``)."""
+        return self.encoding.get_out_dim() * (2 if self.dino_encoding is not None else 1)
+
     def grid_features(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs F"]:
-        """Hash-grid features at scene-space positions (contracted like the Nerfacto field)."""
+        """Hash-grid features at scene-space positions (contracted like the Nerfacto field): the CLIP head's
+        grid, then the DINO head's where it has its own."""
         if self.spatial_distortion is not None:
             x = (self.spatial_distortion(positions) + 2.0) / 4.0
         else:
             x = SceneBox.get_normalized_positions(positions, self.aabb)
-        return self.encoding(x.view(-1, 3)).view(*positions.shape[:-1], -1)
+        x = x.view(-1, 3)
+        feats = self.encoding(x)
+        if self.dino_encoding is not None:
+            feats = torch.cat([feats, self.dino_encoding(x)], dim=-1)
+        return feats.view(*positions.shape[:-1], -1)
+
+    def _clip_features(self, features: Float[Tensor, "*bs F"]) -> Float[Tensor, "*bs G"]:
+        return features if self.dino_encoding is None else features[..., : self.encoding.get_out_dim()]
+
+    def _dino_features(self, features: Float[Tensor, "*bs F"]) -> Float[Tensor, "*bs G"]:
+        return features if self.dino_encoding is None else features[..., self.encoding.get_out_dim():]
 
     def clip_head(self, features: Float[Tensor, "*bs F"], scale_m: Float[Tensor, "*bs 1"]) -> Float[Tensor, "*bs D"]:
         """The CLIP head's raw output; :meth:`clip` normalises it, :func:`render_clip_head` renders it."""
+        features = self._clip_features(features)
         inp = torch.cat([features, scale_m * SCALE_INPUT_PER_METRE], dim=-1)
         return self.clip_net(inp.view(-1, inp.shape[-1])).view(*features.shape[:-1], -1)
 
@@ -76,6 +99,7 @@ class LanguageField(nn.Module):
         return torch.nn.functional.normalize(self.clip_head(features, scale_m), dim=-1)
 
     def dino(self, features: Float[Tensor, "*bs F"]) -> Float[Tensor, "*bs 128"]:
+        features = self._dino_features(features)
         return self.dino_net(features.view(-1, features.shape[-1])).view(*features.shape[:-1], -1)
 
 

@@ -355,7 +355,7 @@ class LerfTogoModel(NerfactoModel):
         lf = self.language_field
         pts = points.to(self.device).float().reshape(-1, 3)
         feats = torch.cat([lf.grid_features(c) for c in pts.split(self.config.language_chunk)]) if len(pts) \
-            else torch.zeros(0, lf.encoding.get_out_dim(), device=self.device)
+            else torch.zeros(0, lf.grid_dim, device=self.device)
         limit = self.config.scale_search_rays if max_search_points == -1 else max_search_points
         return subsampled_scale_search(self._relevancy_fn(feats, None, self._encode([phrase])[0]), len(pts),
                                        list(scales or self.config.query_scales_m),
@@ -485,7 +485,7 @@ class LerfTogoModel(NerfactoModel):
 
         chunk = self.config.language_chunk
         feats = torch.cat([lf.grid_features(p) for p in positions.split(chunk)]) if len(positions) else \
-            torch.zeros(0, *positions.shape[1:-1], lf.encoding.get_out_dim(), device=self.device)
+            torch.zeros(0, *positions.shape[1:-1], lf.grid_dim, device=self.device)
         out: Dict[str, Tensor] = {}
         if request.dino or request.dino_pca:
             dino = torch.cat([render_features(wc, lf.dino(fc)) for fc, wc in zip(feats.split(chunk), weights.split(chunk))]) \

@@ -4,8 +4,9 @@ from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, 
                                             render_features, top_weight_samples)
 
 
-def _field(clip_dim=24):
-    cfg = LanguageFieldConfig(num_levels=4, max_res=32, log2_hashmap_size=10, clip_hidden_dim=32, dino_hidden_dim=32)
+def _field(clip_dim=24, dino_grid=False):
+    cfg = LanguageFieldConfig(num_levels=4, max_res=32, log2_hashmap_size=10, clip_hidden_dim=32, dino_hidden_dim=32,
+                              dino_grid=dino_grid)
     return LanguageField(cfg, clip_dim=clip_dim, aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]]))
 
 
@@ -36,6 +37,28 @@ def test_rendering_and_gradients_reach_the_language_grid_only():
     (clip.sum() + dino.sum()).backward()
     assert field.encoding.hash_table.grad is not None and field.encoding.hash_table.grad.abs().sum() > 0
     assert density_weights.grad is None  # language supervision never moves geometry
+
+
+def test_a_dino_grid_of_its_own_takes_only_the_dino_loss():
+    """With ``dino_grid`` the CLIP loss moves the CLIP grid only and the DINO loss the DINO grid only, so weighting
+    one loss up cannot take detail from the other; without it both pull the one shared grid (LERF)."""
+    torch.manual_seed(0)
+    pos = torch.rand(4, 6, 3) * 2 - 1
+    weights = torch.rand(4, 6, 1)
+    own = _field(dino_grid=True)
+    feats = own.grid_features(pos)
+    assert feats.shape == (4, 6, own.grid_dim) and own.grid_dim == 2 * own.encoding.get_out_dim()
+    render_clip_head(weights, own.clip_head(feats, torch.full((4, 6, 1), 0.05))).sum().backward()
+    assert own.encoding.hash_table.grad.abs().sum() > 0
+    assert own.dino_encoding.hash_table.grad is None or own.dino_encoding.hash_table.grad.abs().sum() == 0
+    own.zero_grad(set_to_none=True)
+    render_features(weights, own.dino(own.grid_features(pos))).sum().backward()
+    assert own.dino_encoding.hash_table.grad.abs().sum() > 0
+    assert own.encoding.hash_table.grad is None or own.encoding.hash_table.grad.abs().sum() == 0
+    shared = _field()
+    assert shared.dino_encoding is None and shared.grid_dim == shared.encoding.get_out_dim()
+    render_features(weights, shared.dino(shared.grid_features(pos))).sum().backward()
+    assert shared.encoding.hash_table.grad.abs().sum() > 0
 
 
 def test_top_weight_samples_keeps_each_rays_heaviest_samples():
