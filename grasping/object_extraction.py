@@ -183,7 +183,8 @@ def seed_search(scene: GraspScene, points: Float[np.ndarray, "N 3"], phrase: str
       the phrase is no closer than the canonical negatives anywhere;
     * where the scene knows its objects (``object_names()``, simulated scenes), another object's phrase
       is more relevant than the query around the query's own best point (the mean over the foreground
-      points within half the chosen scale), at the same scale. This is what tells
+      points within half the chosen scale), averaged over the scales at which the query reaches the floor
+      there. This is what tells
       "red teapot" from the pink teacup it lands on: a saturating sentence encoder puts any object phrase
       far above the generic negatives (0.98 for that pair), but at the teacup "pink teacup" still beats
       "red teapot", while at a present object its own phrase beats every other object's. The comparison is
@@ -203,13 +204,24 @@ def seed_search(scene: GraspScene, points: Float[np.ndarray, "N 3"], phrase: str
         # scale for every phrase: the same embeddings are read. A single point is not enough on a trained field,
         # whose embeddings blur between neighbouring objects (0.998 vs 0.997 at one point of a 600-step model).
         near = pts[np.linalg.norm(pts - seed, axis=1) <= search.scale / 2]
-        around = {p: float(np.mean(scene.relevancy_at(near, p, scales=(search.scale,)).relevancy)) for p in [phrase, *rivals]}
+        # Identity over every scale at which the query is present there (relevancy at the floor or above), not at
+        # the chosen one alone: an object phrase saturates (0.98) at a part's scale too, where a trained field reads
+        # the part and two similar phrases differ by noise ("shiny black spoon" 0.979, "black matte spoon" 0.982 on
+        # the shiny spoon's bowl at 1 cm, its own phrase ahead at 4-8 cm). Scales where the query is absent are the
+        # neighbours' context (at 13-30 cm "bread knife" reads higher than "steak knife" on the steak knife).
+        scales = np.asarray(config.scales or scene.query_scales, dtype=np.float64)
+        per_scale = {p: np.array([np.mean(scene.relevancy_at(near, p, scales=(float(s),)).relevancy) for s in scales])
+                     for p in [phrase, *rivals]}
+        present = per_scale[phrase] >= floor
+        if not present.any():
+            present = scales == search.scale
+        around = {p: float(v[present].mean()) for p, v in per_scale.items()}
         best = max(rivals, key=lambda p: around[p])
         if around[best] > around[phrase]:
             raise ObjectNotFoundError(
                 f"{phrase!r} is not in {scene.name!r}: around its most relevant point the scene's {best!r} fits better "
-                f"(mean relevancy {around[best]:.3f} > {around[phrase]:.3f} within {search.scale * 50:.0f} cm, "
-                f"at the {search.scale * 100:.0f} cm scale)")
+                f"(mean relevancy {around[best]:.3f} > {around[phrase]:.3f} within {search.scale * 50:.0f} cm, over the "
+                f"{int(present.sum())} scales at which the query reaches {floor:.2f})")
     return search
 
 

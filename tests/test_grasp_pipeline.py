@@ -332,12 +332,13 @@ def test_grasps_from_a_trained_model(trained_mugs):
 
 class _PhraseScene:
     """Relevancy from fixed per-phrase scores (a stand-in for the oracle's saturating encoder): point i's
-    embedding matches ``scores[phrase][i]``; the relevancy is LERF's against one generic negative at 0."""
+    embedding matches ``scores[phrase][i]`` (or ``[i][k]`` at the k-th of ``query_scales``); the relevancy is
+    LERF's against one generic negative at 0."""
 
     name, relevancy_floor = "stand-in", 0.8
 
-    def __init__(self, scores, names):
-        self.scores, self.names = scores, names
+    def __init__(self, scores, names, query_scales=(0.05,)):
+        self.scores, self.names, self.query_scales = scores, names, tuple(query_scales)
 
     def object_names(self):
         return list(self.names)
@@ -345,9 +346,13 @@ class _PhraseScene:
     def relevancy_at(self, points, phrase, mask=None, scales=None):
         from grasping.scene import relevancy_scale_search
 
+        scales = tuple(scales or self.query_scales)
         idx = np.asarray(points)[:, 0].astype(int)
-        rel = 1 / (1 + np.exp(-10 * np.asarray(self.scores[phrase], float)[idx]))
-        return relevancy_scale_search(rel[:, None], (scales or (0.05,))[:1], mask)
+        table = np.asarray(self.scores[phrase], float)
+        table = table.reshape(len(table), -1) * np.ones((1, len(self.query_scales)))
+        cols = [self.query_scales.index(s) for s in scales]
+        rel = 1 / (1 + np.exp(-10 * table[idx][:, cols]))
+        return relevancy_scale_search(rel, scales, mask)
 
 
 def test_absence_compares_the_query_with_the_scenes_other_objects():
@@ -367,6 +372,28 @@ def test_absence_compares_the_query_with_the_scenes_other_objects():
     assert np.argmax(seed_search(scene, points, "mug", cfg).relevancy) == 1
     # without known objects (a real capture) only the floor decides
     assert seed_search(_PhraseScene(scores, []), points, "red teapot", cfg).activation > 0.8
+
+
+def test_absence_is_judged_over_every_scale():
+    """Two similar phrases saturate alike at a part's scale, where the query's best point is chosen; which object
+    the point is on shows at the larger scales at which the query is still present (a trained field: "shiny black
+    spoon" 0.979 vs "black matte spoon" 0.982 on the shiny spoon's bowl at 1 cm, its own phrase ahead from 4 cm)."""
+    from grasping.object_extraction import ObjectExtractionConfig, ObjectNotFoundError, seed_search
+
+    points = np.array([[0.0, 0, 0], [1.0, 0, 0]])  # point 0 on the shiny spoon, point 1 on the matte one
+    scales = (0.01, 0.04, 0.08, 0.2)
+    # at 0.2 the shiny spoon's phrase is absent at its own point (0.62 < the 0.8 floor) and the matte one's reads
+    # higher (the neighbour in the crop): the query's absent scales are not compared
+    scores = {"shiny black spoon": [[0.60, 0.40, 0.30, 0.05], [0.45, 0.10, 0.05, 0.0]],
+              "black matte spoon": [[0.61, 0.30, 0.15, 0.30], [0.62, 0.40, 0.30, 0.30]]}
+    scene = _PhraseScene(scores, list(scores), query_scales=scales)
+    cfg = ObjectExtractionConfig()
+    found = seed_search(scene, points, "shiny black spoon", cfg)
+    assert found.scale == 0.01 and int(np.argmax(found.relevancy)) == 0
+    assert int(np.argmax(seed_search(scene, points, "black matte spoon", cfg).relevancy)) == 1
+    # judged at the chosen scale alone, the rival's 0.61 would win and refuse a present object
+    with pytest.raises(ObjectNotFoundError, match="'black matte spoon' fits better"):
+        seed_search(scene, points, "shiny black spoon", ObjectExtractionConfig(scales=(0.01,)))
 
 
 @pytest.mark.slow
