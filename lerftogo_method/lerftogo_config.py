@@ -6,8 +6,7 @@ from a plugin is circular (it discovers plugins) and costs seconds.
 * ``lerftogo`` — the paper's settings (GPU): 2k steps, 4096 rays per batch, staged depth regularization
   (settle 500, ramp 1500), ZoeDepth prior.
 * ``lerftogo-cpu`` — sized for a laptop CPU and the simulated captures: a few hundred steps on small
-  batches and grids, the schedule compressed to match, the CLIP loss weighted 3.0 (LERF: 0.1) with
-  log-uniform crop sizes so that its few language steps fit the small crops, DINO on a grid of its own, no camera-pose optimization (simulated poses
+  batches and grids, the schedule compressed to match, no camera-pose optimization (simulated poses
   are exact: pass ``--pipeline.model.camera-optimizer.mode SO3xR3`` for a real capture) and the
   ``oracle-depth`` prior, which needs the depth files that ``lerftogo-sim-capture`` writes (use
   ``--pipeline.datamanager.mono-depth.extractor`` to change it).
@@ -109,16 +108,9 @@ def lerftogo_cpu_config() -> LerfTogoTrainerConfig:
                 mono_depth=MonoDepthConfig(extractor="oracle-depth"),
                 clip_extractor="oracle-clip",
                 dino_extractor="oracle-dino",
-                # Small crops are where parts differ: as many rays per doubling of the crop side (see clip_loss_mult).
-                crop_size_sampling="log-uniform",
             ),
             model=LerfTogoModelConfig(
                 eval_num_rays_per_chunk=1 << 12,
-                # At LERF's 0.1 these 500 language steps do not fit the CLIP targets of the smallest crops: on the
-                # Fragile capture the lightbulb's screw reads 0.92 for "screw" in its training targets (the rest of
-                # the bulb 0.54), the trained field 0.57 (0.54). With 3.0 and the log-uniform crops: 0.94 (0.53).
-                # The paper profile keeps LERF's weight and draw (not measured with real CLIP here).
-                clip_loss_mult=3.0,
                 average_init_density=0.01,
                 far_plane_m=TABLETOP_FAR_PLANE_M,
                 large_heads=False,
@@ -133,10 +125,7 @@ def lerftogo_cpu_config() -> LerfTogoTrainerConfig:
                 ],
                 proposal_warmup=600,
                 schedule=StagedScheduleConfig(settle_steps=100, ramp_steps=250),
-                # DINO on its own grid: sharing one, the 3.0 CLIP loss took the detail the masks are cut from (Kitchen's
-                # dust brush and Tools' measuring tape lost their handle / base from the mask); 144 s vs 131-147 s.
-                language=LanguageFieldConfig(num_levels=12, log2_hashmap_size=16, clip_hidden_dim=128, dino_hidden_dim=128,
-                                             dino_grid=True),
+                language=LanguageFieldConfig(num_levels=12, log2_hashmap_size=16, clip_hidden_dim=128, dino_hidden_dim=128),
                 # Simulated poses are exact; for a real capture turn this back on (SO3xR3).
                 camera_optimizer=CameraOptimizerConfig(mode="off"),
             ),
