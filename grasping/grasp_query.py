@@ -159,7 +159,7 @@ def run_grasp_query(
                                 everything, None, None, joint, ranked, timings, proposal_cloud=cloud, proposal_mask=everything)
 
     extraction = cfg.extraction if scales is None else replace(cfg.extraction, scales=scales)
-    instances = timed("object_extraction", lambda: extract_objects(scene, object_phrase, extraction))
+    instances = timed("object_extraction", lambda: extract_objects(scene, object_phrase, extraction, confirmed=cloud.points))
     obj = instances[0]
     for k, v in obj.timings.items():
         timings[f"extraction.{k}"] = v

@@ -35,6 +35,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from jaxtyping import Bool, Float, Int
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from grasping.flood_fill import FloodFillConfig
 from grasping.foreground import ForegroundConfig, ForegroundProjection, foreground_mask
@@ -45,8 +46,8 @@ from grasping.scene import MAX_DEPTH_SPREAD, GraspScene, PointRelevancy, SceneVi
 from grasping.thin_parts import TableAppearance, ThinPartCompletionConfig
 from grasping.view_normals import view_normals
 
-__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "competing_phrases", "extract_objects",
-           "orbit_cameras", "seed_search", "single_depth", "top_down_camera"]
+__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "competing_phrases", "confirmed_pixels",
+           "extract_objects", "orbit_cameras", "seed_search", "single_depth", "top_down_camera"]
 
 
 class ObjectNotFoundError(RuntimeError):
@@ -331,8 +332,25 @@ def _render_top_down(scene: GraspScene, camera: VirtualCamera) -> SceneView:
     return render(camera, with_dino=True) if render is not None else scene.render(camera, with_dino=True)
 
 
-def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtractionConfig] = None) -> List[ExtractedObject]:
-    """The instance(s) of ``phrase`` in ``scene``, best first (one unless ``config.all_instances``)."""
+def confirmed_pixels(view: SceneView, candidates: Bool[np.ndarray, "H W"],
+                     confirmed: Float[np.ndarray, "M 3"]) -> Bool[np.ndarray, "H W"]:
+    """``candidates`` whose point lies within :data:`MAX_DEPTH_SPREAD` of a ``confirmed`` point (the scene cloud,
+    which keeps only what other views see too), or all of them when none does. A floater can pass the single-depth
+    test: on a cpu-fast Bottles NeRF the five best pixels for "purple cleaning spray" lay 26-28 mm above the
+    bottle, on nothing, and the object mask was cut around them."""
+    if confirmed is None or len(confirmed) == 0 or not candidates.any():
+        return candidates
+    d, _ = cKDTree(np.asarray(confirmed, dtype=np.float64)).query(view.points[candidates],
+                                                                  distance_upper_bound=MAX_DEPTH_SPREAD)
+    out = np.zeros_like(candidates)
+    out[candidates] = np.isfinite(d)
+    return out if out.any() else candidates
+
+
+def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtractionConfig] = None,
+                    confirmed: Optional[Float[np.ndarray, "M 3"]] = None) -> List[ExtractedObject]:
+    """The instance(s) of ``phrase`` in ``scene``, best first (one unless ``config.all_instances``). With
+    ``confirmed`` (the scene cloud's points) only pixels that it confirms may seed (:func:`confirmed_pixels`)."""
     cfg = config or ObjectExtractionConfig()
     if not phrase or not phrase.strip():
         raise ValueError("the object phrase is empty")
@@ -348,6 +366,7 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
     if not seedable.any():
         raise ObjectNotFoundError(f"no foreground pixel of the top-down view of {scene.name!r} has a single depth "
                                   f"(every one spreads its ray's weight over more than {MAX_DEPTH_SPREAD * 100:.0f} cm)")
+    seedable = confirmed_pixels(view, seedable, confirmed)
     search = seed_search(scene, view.points[seedable], phrase, cfg)
     rel_img = np.zeros(fg.shape)
     rel_img[seedable] = search.relevancy

@@ -217,6 +217,22 @@ def test_the_seed_is_never_a_pixel_without_a_single_depth(gt_scenes):
         extract_objects(everything, "blue mug")
 
 
+def test_only_pixels_the_scene_cloud_confirms_may_seed():
+    """A floater that passes the single-depth test (a trained field's blob 27 mm over a bottle) may not seed when the
+    scene cloud, which keeps only what several views see, has nothing there; with nothing confirmed the
+    candidates stay as they were."""
+    from types import SimpleNamespace
+
+    from grasping.object_extraction import confirmed_pixels
+
+    view = SimpleNamespace(points=np.array([[[0.0, 0, 0.10], [0.0, 0, 0.127], [0.05, 0, 0.104], [0.1, 0, 0.1]]]))
+    candidates = np.array([[True, True, True, False]])
+    cloud = np.array([[0.0, 0, 0.10], [0.05, 0, 0.10], [0.1, 0, 0.1]])
+    assert confirmed_pixels(view, candidates, cloud).tolist() == [[True, False, True, False]]
+    assert confirmed_pixels(view, candidates, cloud + [0.0, 0.0, 0.5]).tolist() == candidates.tolist()
+    assert confirmed_pixels(view, candidates, None).tolist() == candidates.tolist()
+
+
 @pytest.mark.slow
 def test_all_instances_returns_every_matching_object(gt_scenes):
     from grasping.object_extraction import ObjectExtractionConfig, extract_objects
