@@ -37,7 +37,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-__all__ = ["FloodFill", "FloodFillConfig", "flood_fill", "flood_fill_instances"]
+__all__ = ["FloodFill", "FloodFillConfig", "flood_fill", "flood_fill_instances", "seeded_components"]
 
 Projection = Callable[[np.ndarray], np.ndarray]
 Seed = Union[int, np.integer, Sequence[float], np.ndarray]
@@ -162,7 +162,7 @@ class FloodFill:
         local = local[(local < len(cand)) & (cand[np.minimum(local, len(cand) - 1)] == starts_arr)]
         sub = self.points[cand]
         if self.config.method == "graph":
-            reached = _component_graph(sub, local, self.config.radius)
+            reached = seeded_components(sub, local, self.config.radius)
         elif self.config.method == "frontier":
             reached = _component_frontier(sub, local, self.config.radius)
         else:
@@ -173,8 +173,9 @@ class FloodFill:
         return [self.fill(s) for s in seeds]
 
 
-def _component_graph(points: np.ndarray, seeds: np.ndarray, radius: float) -> np.ndarray:
-    """Union of the radius-graph components containing any of ``seeds``."""
+def seeded_components(points: Float[np.ndarray, "N 3"], seeds: Int[np.ndarray, "S"], radius: float) -> Int[np.ndarray, "M"]:
+    """Indices (sorted) of the points in the ``radius``-graph components that hold any of ``seeds``: what a flood
+    fill without a feature test reaches (the fill's connectivity, shared with :mod:`grasping.thin_parts`)."""
     n = len(points)
     seeds = np.atleast_1d(np.asarray(seeds, dtype=np.int64))
     if n == 1:

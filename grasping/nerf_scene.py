@@ -204,6 +204,12 @@ class NerfScene:
         return self.model.dino_at_points(self._points_tensor(pts)).cpu().numpy().astype(np.float32)
 
     @torch.no_grad()
+    def per_scale_relevancy(self, points: Float[np.ndarray, "N 3"], phrases: Sequence[str],
+                            scales: Sequence[float]) -> Dict[str, Float[np.ndarray, "N S"]]:
+        table = self.model.point_relevancy_per_scale(self._points_tensor(np.asarray(points).reshape(-1, 3)),
+                                                     list(phrases), [float(s) for s in scales])
+        return {p: table[k].detach().cpu().numpy().astype(np.float64) for k, p in enumerate(phrases)}
+
     def relevancy_at(self, points: Float[np.ndarray, "N 3"], phrase: str, mask: Optional[Bool[np.ndarray, "N"]] = None,
                      scales: Optional[Sequence[float]] = None) -> PointRelevancy:
         """Every scale on an even subsample of the considered points (the model's ``scale_search_rays``),

@@ -211,8 +211,8 @@ def seed_search(scene: GraspScene, points: Float[np.ndarray, "N 3"], phrase: str
         # the shiny spoon's bowl at 1 cm, its own phrase ahead at 4-8 cm). Scales where the query is absent are the
         # neighbours' context (at 13-30 cm "bread knife" reads higher than "steak knife" on the steak knife).
         scales = np.asarray(config.scales or scene.query_scales, dtype=np.float64)
-        per_scale = {p: np.array([np.mean(scene.relevancy_at(near, p, scales=(float(s),)).relevancy) for s in scales])
-                     for p in [phrase, *rivals]}
+        per_scale = {p: table.mean(axis=0) for p, table in
+                     scene.per_scale_relevancy(near, [phrase, *rivals], [float(s) for s in scales]).items()}
         present = per_scale[phrase] >= floor
         if not present.any():
             present = scales == search.scale
@@ -333,7 +333,7 @@ def _render_top_down(scene: GraspScene, camera: VirtualCamera) -> SceneView:
 
 
 def confirmed_pixels(view: SceneView, candidates: Bool[np.ndarray, "H W"],
-                     confirmed: Float[np.ndarray, "M 3"]) -> Bool[np.ndarray, "H W"]:
+                     confirmed: Optional[Float[np.ndarray, "M 3"]]) -> Bool[np.ndarray, "H W"]:
     """``candidates`` whose point lies within :data:`MAX_DEPTH_SPREAD` of a ``confirmed`` point (the scene cloud,
     which keeps only what other views see too), or all of them when none does. A floater can pass the single-depth
     test: on a cpu-fast Bottles NeRF the five best pixels for "purple cleaning spray" lay 26-28 mm above the

@@ -163,6 +163,12 @@ class GraspScene(Protocol):
         """Relevancy of ``phrase`` at world points; the scale search considers only ``mask``'s points."""
         ...
 
+    def per_scale_relevancy(self, points: Float[np.ndarray, "N 3"], phrases: Sequence[str],
+                            scales: Sequence[float]) -> Dict[str, Float[np.ndarray, "N S"]]:
+        """Relevancy of each phrase at every one of ``scales`` (no search): the features at the points are read once
+        for all phrases and scales."""
+        ...
+
     def training_cameras(self) -> List[VirtualCamera]:
         """The cameras the scene was captured (and trained) from."""
         ...

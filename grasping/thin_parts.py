@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 from jaxtyping import Bool, Float
-from grasping.flood_fill import _component_graph
+from grasping.flood_fill import seeded_components
 from grasping.proposals.antipodal import AntipodalConfig, table_band
 
 if TYPE_CHECKING:
@@ -147,5 +147,5 @@ class ThinPartCompletion:
             candidate &= ~(distinct & (d_other < d_ref))
         nodes = np.flatnonzero(mask | candidate)
         out = mask.copy()
-        out[nodes[_component_graph(np.asarray(points)[nodes], np.flatnonzero(mask[nodes]), radius)]] = True
+        out[nodes[seeded_components(np.asarray(points)[nodes], np.flatnonzero(mask[nodes]), radius)]] = True
         return out

@@ -361,6 +361,26 @@ class LerfTogoModel(NerfactoModel):
                                        list(scales or self.config.query_scales_m),
                                        mask=None if mask is None else mask.reshape(-1).to(feats.device), max_search_points=limit)
 
+    @torch.no_grad()
+    def point_relevancy_per_scale(self, points: Tensor, phrases: Sequence[str], scales: Sequence[float]) -> Tensor:
+        """Relevancy (P, N, S) of each of ``phrases`` at 3D points and every one of ``scales``: one pass over the
+        grid and one CLIP head evaluation per scale, shared by the phrases."""
+        assert self.language_field is not None, "no language field"
+        lf = self.language_field
+        pts = points.to(self.device).float().reshape(-1, 3)
+        out = torch.zeros(len(phrases), len(pts), len(scales), device=self.device)
+        if len(pts) == 0 or not len(phrases) or not len(scales):
+            return out
+        feats = torch.cat([lf.grid_features(c) for c in pts.split(self.config.language_chunk)])
+        positives, negatives = self._encode(list(phrases)), self._negatives()
+        for j, scale in enumerate(scales):
+            for i in range(0, len(pts), self.config.language_chunk):
+                fc = feats[i: i + self.config.language_chunk]
+                emb = lf.clip(fc, torch.full((len(fc), 1), float(scale), device=fc.device))
+                for k, positive in enumerate(positives):
+                    out[k, i: i + len(fc), j] = relevancy(emb, positive, negatives)
+        return out
+
     def language_active(self) -> bool:
         return self.language_field is not None and (not self.training or self.config.schedule.language_active(self.step))
 

@@ -184,7 +184,7 @@ class _HazeOver:
         self._hazy.append(points[hazy])
         return replace(view, points=points, depth_spread=np.where(hazy, self._lift, 0.001))
 
-    def relevancy_at(self, points, phrase, mask=None, scales=None):
+    def per_scale_relevancy(self, points, phrases, scales):
         from scipy.spatial import cKDTree
 
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -193,10 +193,14 @@ class _HazeOver:
             hazy = cKDTree(np.concatenate(self._hazy)).query(pts)[0] < 1e-9
         ground = pts.copy()
         ground[hazy, 2] -= self._lift
+        out = self._inner.per_scale_relevancy(ground, list(phrases), scales)
+        for per in out.values():
+            per[hazy] = np.minimum(per[hazy] + 0.01, 1.0)
+        return out
+
+    def relevancy_at(self, points, phrase, mask=None, scales=None):
         scales = tuple(scales or self._inner.query_scales)
-        per = self._inner.per_scale_relevancy(ground, [phrase], scales)[phrase]
-        per[hazy] = np.minimum(per[hazy] + 0.01, 1.0)
-        return relevancy_scale_search(per, scales, mask)
+        return relevancy_scale_search(self.per_scale_relevancy(points, [phrase], scales)[phrase], scales, mask)
 
 
 @pytest.mark.slow
@@ -359,16 +363,21 @@ class _PhraseScene:
     def object_names(self):
         return list(self.names)
 
+    def per_scale_relevancy(self, points, phrases, scales):
+        idx = np.asarray(points)[:, 0].astype(int)
+        cols = [self.query_scales.index(s) for s in scales]
+        out = {}
+        for phrase in phrases:
+            table = np.asarray(self.scores[phrase], float)
+            table = table.reshape(len(table), -1) * np.ones((1, len(self.query_scales)))
+            out[phrase] = 1 / (1 + np.exp(-10 * table[idx][:, cols]))
+        return out
+
     def relevancy_at(self, points, phrase, mask=None, scales=None):
         from grasping.scene import relevancy_scale_search
 
         scales = tuple(scales or self.query_scales)
-        idx = np.asarray(points)[:, 0].astype(int)
-        table = np.asarray(self.scores[phrase], float)
-        table = table.reshape(len(table), -1) * np.ones((1, len(self.query_scales)))
-        cols = [self.query_scales.index(s) for s in scales]
-        rel = 1 / (1 + np.exp(-10 * table[idx][:, cols]))
-        return relevancy_scale_search(rel, scales, mask)
+        return relevancy_scale_search(self.per_scale_relevancy(points, [phrase], scales)[phrase], scales, mask)
 
 
 def test_absence_compares_the_query_with_the_scenes_other_objects():

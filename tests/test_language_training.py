@@ -84,6 +84,14 @@ def test_model_renders_and_supervises_language(mugs_capture: Path, language_rays
     assert clip.shape == (5, 384) and dino.shape == (5, 128)
     result = model.point_relevancy(points, "handle", scales=[0.02, 0.1])
     assert result.relevancy.shape == (5,) and result.scale in (0.02, 0.1)
+    # the per-scale table is the relevancy at each scale, for every phrase at once
+    points = torch.rand(7, 3) - 0.5
+    table = model.point_relevancy_per_scale(points, ["handle", "blue mug"], [0.02, 0.1])
+    assert table.shape == (2, 7, 2)
+    for k, phrase in enumerate(["handle", "blue mug"]):
+        for j, s in enumerate([0.02, 0.1]):
+            alone = model.point_relevancy(points, phrase, scales=[s]).relevancy
+            assert torch.allclose(table[k, :, j], alone, atol=1e-5)
 
 
 def test_loaded_model_rebuilds_the_same_language_field(mugs_capture: Path):
