@@ -76,8 +76,10 @@ class GripperPhysics:
     linkage moves them. With two independent force-capped servos, a jaw closed vertically (a side grasp
     pinching a handle from above and below) cannot carry the object's weight: both servos sit at the force
     limit, so the held object and both fingers sink together until the upper finger reaches its stop."""
+    finger_limit_solref: Tuple[float, float] = (0.004, 1.0)
+    """Finger joints' travel limits: time constant (s) and damping ratio."""
     coupling_solref: Tuple[float, float] = (0.004, 1.0)
-    """Finger coupling: time constant (s) and damping ratio, as stiff as the joints' limits."""
+    """Finger coupling: time constant (s) and damping ratio, as stiff as ``finger_limit_solref``."""
 
 
 @dataclass
@@ -231,7 +233,7 @@ def _finger_xml(g: GripperPhysics, side: str, sign: int) -> str:
     geo = g.geometry
     boxes = {b.name: b for b in geo.boxes(0.0)}
     joint = _el("joint", name=f"finger_{side}", type="slide", axis=(0, sign, 0), range=(0, geo.max_opening / 2),
-                solreflimit=(0.004, 1), armature=g.finger_armature, damping=1.0)
+                solreflimit=g.finger_limit_solref, armature=g.finger_armature, damping=1.0)
     link = _box_geom(boxes[f"{side} finger"], f"finger_{side}_link", mass=0.8 * g.finger_mass, class_="gripper",
                      friction=g.link_friction)
     pad = _box_geom(boxes[f"{side} finger pad"], f"finger_{side}_pad", mass=0.2 * g.finger_mass, class_="pad")
