@@ -501,3 +501,23 @@ def test_footprint_check_catches_overlap():
     c = _footprints(mug.transformed(pose_from((0.0, 0.2, 0.0))))
     assert min(_polygon_distance(p, q) for p in a for q in b) == 0.0
     assert min(_polygon_distance(p, q) for p in a for q in c) == pytest.approx(0.2 - 0.08, abs=2e-3)
+
+
+def test_part_fit_measures_the_jaws_need():
+    """bench_part_fit's geometry: a box's narrowest caliper is its thinnest side, whatever its yaw; a button's top
+    below the dome around it stands at a negative height."""
+    import math
+
+    from benchmarks.bench_part_fit import _directions, _level_directions, narrowest_width, standing_height
+
+    rng = np.random.default_rng(0)
+    box = rng.uniform(-0.5, 0.5, (4000, 3)) * np.array([0.08, 0.03, 0.05])
+    a = math.radians(37.0)
+    box = box @ np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]]).T
+    dirs = np.concatenate([_directions(3000), _level_directions()])
+    assert narrowest_width(box, dirs) == pytest.approx(0.03, abs=0.001)
+    assert narrowest_width(box, _level_directions()) == pytest.approx(0.03, abs=0.001)
+    button = np.array([[0.0, 0.0, 0.010], [0.003, 0.0, 0.012]])
+    dome = np.array([[0.008, 0.0, 0.015], [0.05, 0.0, 0.030]])  # only the first lies within reach
+    assert standing_height(button, dome, 0.013) == pytest.approx(-0.003)
+    assert standing_height(button, np.zeros((0, 3)), 0.013) == pytest.approx(0.002)
