@@ -427,9 +427,30 @@ def test_proposals_on_a_box_close_across_its_narrow_side():
     assert np.any(R[:, 2, 0] < -0.99)  # grasps from above exist
     assert np.all(res.grasps[:, 16] == -1) and np.all(np.diff(res.grasps[:, 0]) <= 0)  # best first
     wa, wc = cfg.confidence_weights
-    np.testing.assert_allclose(res.grasps[:, 0], wa * res.alignment + wc * res.contact, atol=1e-12)
+    bw = cfg.balance_weight
+    np.testing.assert_allclose(res.grasps[:, 0], (1 - bw) * (wa * res.alignment + wc * res.contact) + bw * res.balance,
+                               atol=1e-12)
     assert np.all(res.alignment >= math.cos(math.atan(cfg.friction_coef)) - 1e-9)
     np.testing.assert_array_equal(cfg.setup().propose_detailed(pts, nrm, lab == 1).grasps, res.grasps)  # seeded
+
+
+def test_the_confidence_prefers_grasps_that_balance_the_object():
+    """A long bar with a heavy block at one end: across the bar, the grasp nearest the centroid has the best balance,
+    one at the far end none; a closing axis through the centroid (or vertical) has no lever at all."""
+    from grasping.proposals.antipodal import AntipodalProposer
+
+    prop = AntipodalConfig(lever_scale=0.1).setup()
+    up, centroid = np.array([0.0, 0, 1]), np.array([0.0, 0, 0.02])
+    across = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])  # columns: approach x, closing y, z
+    R = np.stack([np.stack([-across[:, 2], across[:, 1], across[:, 0]], axis=1)] * 3)  # from above, closing along y
+    t = np.array([[0.02, 0, 0.02], [0.08, 0, 0.02], [0.15, 0, 0.02]])
+    np.testing.assert_allclose(AntipodalProposer._balance(prop, R, t, centroid, up), [0.8, 0.2, 0.0], atol=1e-12)
+    along = R.copy()
+    along[:, :, 1] = [1.0, 0, 0]  # closing along the bar: the axis passes over the centroid
+    np.testing.assert_allclose(AntipodalProposer._balance(prop, along, t, centroid, up), 1.0)
+    vertical = R.copy()
+    vertical[:, :, 1] = [0, 0, 1.0]
+    np.testing.assert_allclose(AntipodalProposer._balance(prop, vertical, t, centroid, up), 1.0)
 
 
 def test_proposals_reject_what_the_gripper_cannot_hold():

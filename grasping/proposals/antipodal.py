@@ -36,7 +36,8 @@ a proposal is clear for the motion planner and the simulated fingers too.
    the normals'); face contacts give a grasp to orientations the normals reject at every depth (a NeRF's cloud). A run thinner than ``thin_width`` (a wire, a stick) has no usable
    normals; it counts as antipodal when the closing axis crosses the part's major axis within the cone. Confidence in [0, 1]: ``alignment`` (the worse contact's cosine from the
    points' normals, face contacts included; 1 = the pads press straight on) and ``contact`` (share of the pad's length the run covers), weighted by
-   ``confidence_weights``. At most ``max_per_seed`` grasps per seed are kept
+   ``confidence_weights``, and ``balance`` (how near the object's centroid the closing axis passes: the weight's
+   torque about it is what pivots a held object), ``balance_weight`` of the whole. At most ``max_per_seed`` grasps per seed are kept
    (best first), then near-duplicates merge (:mod:`grasping.proposals.nms`); in both, the grasps the normals
    confirm go before face-contact-only ones, so adding face contacts never displaces a grasp an exact cloud gave.
 
@@ -140,6 +141,12 @@ class AntipodalConfig:
     max_table_band: float = 0.008
     confidence_weights: Tuple[float, float] = (0.7, 0.3)
     """(alignment, contact); they should sum to 1."""
+    balance_weight: float = 0.2
+    """Share of the confidence that is the grasp's balance, ``1 - lever / lever_scale`` (at least 0): ``lever`` is the
+    horizontal distance from the grasp centre to the object's centroid across the closing axis, the arm of the
+    weight's torque about that axis, which only the pads' torsional friction resists (a saucepan held at the
+    handle's end pivots out of a 10 cm lift; held near the pot it does not). The rest is alignment and contact."""
+    lever_scale: float = 0.15
     max_per_seed: int = 6
     tip_width_step: Optional[float] = 0.004
     """A shallower grasp whose material between the pads is this much narrower than the deepest grasp's (same
@@ -162,6 +169,8 @@ class AntipodalProposals:
     contact: Float[np.ndarray, "G"]
     confirmed: Bool[np.ndarray, "G"]
     """The points' normals pass the friction test (not a face contact alone)."""
+    balance: Optional[Float[np.ndarray, "G"]] = None
+    """``1 - lever / lever_scale`` per grasp (see ``AntipodalConfig.balance_weight``)."""
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -277,7 +286,8 @@ class AntipodalProposer:
         frames = obj_tree.query_ball_point(points[seeds], r=cfg.frame_radius, workers=-1)
         runs = scene.object_tree.query_ball_point(points[seeds], r=scene.run_radius, workers=-1)
 
-        rows, seed_of, aligns, contacts, confirms = [], [], [], [], []
+        centroid = points[obj_idx].mean(axis=0)  # the weight's point of application, as far as the cloud tells
+        rows, seed_of, aligns, contacts, confirms, balances = [], [], [], [], [], []
         for s, fr, rp in zip(seeds, frames, runs):
             p0 = points[s]
             local = points[obj_idx[fr]] - p0
@@ -291,7 +301,9 @@ class AntipodalProposer:
             if out is None:
                 continue
             R, t, width, depth, align, contact, is_tip, confirmed = out
+            balance = self._balance(R, t, centroid, up)
             conf = np.clip(cfg.confidence_weights[0] * align + cfg.confidence_weights[1] * contact, 0, 1)
+            conf = (1 - cfg.balance_weight) * conf + cfg.balance_weight * balance
             # the cap applies to the deepest grasps and to the tips separately: a tip's pads hold less material, so
             # its contact share (and confidence) is lower by construction, and the ranking, not the cap, must judge it.
             # Grasps the points' normals confirm come first; face-contact-only grasps fill the places left.
@@ -302,15 +314,16 @@ class AntipodalProposer:
             aligns.append(align[keep])
             contacts.append(contact[keep])
             confirms.append(confirmed[keep])
+            balances.append(balance[keep])
         if not rows:
             return empty
         grasps = np.concatenate(rows)
         seed_of, align, contact = np.concatenate(seed_of), np.concatenate(aligns), np.concatenate(contacts)
-        confirmed = np.concatenate(confirms)
+        confirmed, balance = np.concatenate(confirms), np.concatenate(balances)
         # a face-contact-only grasp never merges away a normal-confirmed duplicate, whatever their scores
         kept = nms_indices(grasps, cfg.nms, priority=confirmed.astype(np.int64))
         kept = kept[np.argsort(-grasps[kept, SCORE], kind="stable")]  # best first by score
-        return AntipodalProposals(grasps[kept], seed_of[kept], align[kept], contact[kept], confirmed[kept])
+        return AntipodalProposals(grasps[kept], seed_of[kept], align[kept], contact[kept], confirmed[kept], balance[kept])
 
     def _at_seed(self, p0, xs, ys, major, scene: "_Obstacles", run_pts: np.ndarray, near: np.ndarray, far: np.ndarray, up, h):
         """Every orientation's deepest clear grasp at one seed, and its tip grasp where there is one: (R, t, width,
@@ -424,6 +437,13 @@ class AntipodalProposer:
         is_tip = np.arange(len(o_ok)) >= n_deepest
         confirmed = by_normals[di, o_ok]
         return R, t, width[di, o_ok], depths[di], align.reshape(D, O)[di, o_ok], contact, is_tip, confirmed
+
+    def _balance(self, R: np.ndarray, t: np.ndarray, centroid: np.ndarray, up: np.ndarray) -> np.ndarray:
+        """Per grasp, ``1 - lever / lever_scale`` in [0, 1]: ``lever`` is the arm of the weight (along ``-up``, at
+        ``centroid``) about the closing axis through the grasp centre, ``|((centroid - t) x up) . y|``."""
+        r = centroid[None] - t
+        lever = np.abs(np.einsum("ij,ij->i", np.cross(r, up[None]), R[:, :, 1]))
+        return np.clip(1.0 - lever / self.config.lever_scale, 0.0, 1.0)
 
     def _blocked(self, ok, p0, xs, ys, zs, pts, shift, half_o, w_c, depths, margin, fingers: bool) -> np.ndarray:
         """(D, O): the open (depth, orientation) pairs whose gripper boxes hold one of ``pts``."""
