@@ -66,7 +66,6 @@ def main(argv: Optional[list] = None) -> int:
     from lerftogo_eval.suite import load_suite
     from robot.hardware.gripper import DEFAULT_GRIPPER
     from grasping.proposals.antipodal import AntipodalConfig
-    from robot.hardware.protocol import DEFAULT_PROTOCOL
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--suite", required=True)
@@ -75,10 +74,10 @@ def main(argv: Optional[list] = None) -> int:
     ap.add_argument("--samples", type=int, default=4000, help="surface samples per part")
     args = ap.parse_args(argv)
 
-    g, sampler = DEFAULT_GRIPPER, AntipodalConfig()
+    g, sampler = DEFAULT_GRIPPER, AntipodalConfig().setup().config  # setup() resolves the collision margin
     usable = g.max_opening - sampler.width_margin
     reach = g.finger_thickness + g.open_clearance / 2
-    margin = DEFAULT_PROTOCOL.gripper_clearance + 0.0005
+    margin = sampler.collision_margin
     wanted = {tuple(c.split("/", 1)) for c in args.parts.split(",") if c.strip()}
     suite = load_suite(args.suite)
     outcomes: Dict[Tuple[str, str, str], dict] = {}
