@@ -43,7 +43,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=160)
     args = parser.parse_args()
 
-    from lerftogo_method.lazy_lpips import lpips_without_download
+    from lerftogo_method.lazy_metrics import lazy_image_metrics
     from lerftogo_method.lerftogo_config import lerftogo_paper_config
     from lerftogo_method.mono_depth import MonoDepthConfig
     from nerfstudio.configs.method_configs import method_configs
@@ -61,7 +61,7 @@ def main() -> None:
         ours = _trainer(ours_cfg, capture, args.rays, args.device, Path(tmp) / "out")
         stock_cfg = method_configs["nerfacto"]
         stock_cfg.pipeline.model.implementation = "torch"
-        with lpips_without_download():
+        with lazy_image_metrics():
             stock = _trainer(stock_cfg, capture, args.rays, args.device, Path(tmp) / "out")
         times = {"lerftogo": [], "nerfacto": []}
         for step in range(args.warmup + args.steps):

@@ -12,7 +12,7 @@ What differs from Nerfacto, and why:
 * the SparseNeRF local depth-ranking loss against a monocular depth prior, off while poses settle and
   then ramped in (:class:`lerftogo_method.schedule.StagedScheduleConfig`);
 * gradient scaling by squared camera distance with a *metric* reference distance;
-* LPIPS is never downloaded (:mod:`lerftogo_method.lazy_lpips`);
+* image metrics are built on first use and LPIPS is never downloaded (:mod:`lerftogo_method.lazy_metrics`);
 * building the model keeps large freed CPU blocks in glibc's heap (:mod:`lerftogo_method.cpu_memory`;
   ``LERFTOGO_KEEP_FREED_MEMORY=0`` turns it off);
 * with a language field, a viewer query box (``object; part``) and a stable ``dino_pca`` colour output
@@ -38,6 +38,7 @@ from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.field_components.encodings import HashEncoding as NerfstudioHashEncoding
 from nerfstudio.field_components.field_heads import FieldHeadNames
+from nerfstudio.model_components.ray_samplers import ProposalNetworkSampler
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
@@ -52,7 +53,7 @@ from lerftogo_method.gradient_scaling import scale_gradients_by_distance
 from lerftogo_method.hash_encoding import HashEncoding
 from lerftogo_method.contraction import replace_scene_contractions
 from lerftogo_method.cpu_memory import keep_freed_memory
-from lerftogo_method.lazy_lpips import lpips_without_download
+from lerftogo_method.lazy_metrics import lazy_image_metrics
 from lerftogo_method.schedule import StagedScheduleConfig
 from lerftogo_method.viewer_query import StableDinoPca, ViewerQuery, object_region_in_view
 
@@ -90,6 +91,9 @@ class RenderRequest:
     """Rays below this opacity hit nothing and get no language (zeros)."""
     ray_mask: Optional[Tensor] = None
     """(H, W) bool: further restricts the rays that get language."""
+    samples_per_ray: Optional[Tuple[int, ...]] = None
+    """Samples per ray of each proposal pass and of the field, e.g. ``(32, 16, 16)`` (None: the counts the model
+    was trained with). Geometry's cost is nearly linear in them (:meth:`LerfTogoModel.sampler_for`)."""
 
     @property
     def wants_language(self) -> bool:
@@ -226,7 +230,7 @@ class LerfTogoModel(NerfactoModel):
             cfg.hidden_dim = max(cfg.hidden_dim, LARGE_HEAD_WIDTH)
             cfg.hidden_dim_color = max(cfg.hidden_dim_color, LARGE_HEAD_WIDTH)
             cfg.hidden_dim_transient = max(cfg.hidden_dim_transient, LARGE_HEAD_WIDTH)
-        with lpips_without_download():
+        with lazy_image_metrics():
             super().populate_modules()
         replace_hash_encodings(self)
         replace_scene_contractions(self)
@@ -251,6 +255,7 @@ class LerfTogoModel(NerfactoModel):
         self.last_render: Optional[Dict[str, float]] = None
         """Size and seconds of the latest camera render (the viewer's status line reads it)."""
         self.dino_pca = StableDinoPca()
+        self._samplers: Dict[Tuple[int, ...], ProposalNetworkSampler] = {}
         self.viewer_query: Optional[ViewerQuery] = None
         if self.language_field is not None:  # the viewer collects ViewerElement attributes of the model
             self.viewer_query = ViewerQuery(self)
@@ -444,6 +449,28 @@ class LerfTogoModel(NerfactoModel):
             viewer.render_finished(self.last_render or {})
         return outputs
 
+    def sampler_for(self, samples_per_ray: Optional[Tuple[int, ...]]) -> ProposalNetworkSampler:
+        """The proposal sampler with these per-pass counts (the trained one for None or its own counts). It shares
+        the trained sampler's parts and annealing; a separate object, so that renders in other threads (the viewer)
+        keep their counts."""
+        own = self.proposal_sampler
+        counts = None if samples_per_ray is None else tuple(int(c) for c in samples_per_ray)
+        if counts is None or counts == (*own.num_proposal_samples_per_ray, own.num_nerf_samples_per_ray):
+            return own
+        if len(counts) != own.num_proposal_network_iterations + 1 or min(counts) < 1:
+            raise ValueError(f"samples_per_ray needs {own.num_proposal_network_iterations + 1} positive counts "
+                             f"(one per proposal pass, then the field's), got {samples_per_ray}")
+        sampler = self._samplers.get(counts)
+        if sampler is None:
+            sampler = ProposalNetworkSampler(num_proposal_samples_per_ray=counts[:-1], num_nerf_samples_per_ray=counts[-1],
+                                             num_proposal_network_iterations=own.num_proposal_network_iterations,
+                                             update_sched=own.update_sched, initial_sampler=own.initial_sampler,
+                                             pdf_sampler=own.pdf_sampler)
+            self._samplers[counts] = sampler
+        sampler._anneal, sampler._step = own._anneal, own._step
+        sampler.train(own.training)
+        return sampler
+
     @torch.no_grad()
     def render_camera(self, camera_ray_bundle: RayBundle, request: RenderRequest = RenderRequest()) -> Dict[str, Tensor]:
         """Render an (H, W) ray bundle: geometry for every ray, then the language ``request`` asks for.
@@ -458,12 +485,14 @@ class LerfTogoModel(NerfactoModel):
         input_device = camera_ray_bundle.directions.device
         language = request.wants_language and self.language_field is not None
         lists: Dict[str, List[Tensor]] = defaultdict(list)
+        sampler = self.sampler_for(request.samples_per_ray)
         for start in range(0, n, self.config.eval_num_rays_per_chunk):
             bundle = camera_ray_bundle.get_row_major_sliced_ray_bundle(start, start + self.config.eval_num_rays_per_chunk)
             bundle = bundle.to(self.device)
             if self.collider is not None:
                 bundle = self.collider(bundle)
-            for key, value in self.get_outputs(bundle, language_samples=language, depth_spread=request.depth_spread).items():
+            for key, value in self.get_outputs(bundle, language_samples=language, depth_spread=request.depth_spread,
+                                               sampler=sampler).items():
                 if isinstance(value, Tensor):
                     lists[key].append(value if key.startswith("_") else value.to(input_device))
         flat = {key: torch.cat(values) for key, values in lists.items()}
@@ -571,13 +600,16 @@ class LerfTogoModel(NerfactoModel):
         return self.config.depth_ranking_mult * self.config.schedule.depth_weight(step)
 
     # -- forward --------------------------------------------------------------------------
-    def get_outputs(self, ray_bundle: RayBundle, language_samples: bool = False, depth_spread: bool = False) -> Dict[str, Tensor]:
+    def get_outputs(self, ray_bundle: RayBundle, language_samples: bool = False, depth_spread: bool = False,
+                    sampler: Optional[ProposalNetworkSampler] = None) -> Dict[str, Tensor]:
         """Nerfacto's outputs (+ the language field while training). In eval mode only rgb, depth and
         accumulation; ``language_samples`` adds each ray's heaviest samples for :meth:`render_camera`,
-        ``depth_spread`` the interquartile range of its weight distribution."""
+        ``depth_spread`` the interquartile range of its weight distribution; ``sampler`` replaces the trained
+        proposal sampler (:meth:`sampler_for`)."""
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
-        ray_samples, weights_list, ray_samples_list = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
+        sampler = sampler if sampler is not None else self.proposal_sampler
+        ray_samples, weights_list, ray_samples_list = sampler(ray_bundle, density_fns=self.density_fns)
         per_ray = self.field.direction_encoding
         per_ray.samples_per_ray = 0 if self.training else int(ray_samples.shape[-1])  # inference: one encoding per ray
         try:

@@ -99,7 +99,7 @@ def test_model_uses_our_hash_grids_and_never_downloads_lpips(tmp_path, monkeypat
     from nerfstudio.field_components.encodings import HashEncoding as NerfstudioHashEncoding
 
     from lerftogo_method.hash_encoding import HashEncoding
-    from lerftogo_method.lazy_lpips import LazyLPIPS
+    from lerftogo_method.lazy_metrics import LazyLPIPS, LazyPSNR
 
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
     model = _tiny_model()
@@ -110,8 +110,73 @@ def test_model_uses_our_hash_grids_and_never_downloads_lpips(tmp_path, monkeypat
         assert net.encoding is net.mlp_base[0]  # shared references survive the swap
     assert isinstance(model.lpips, LazyLPIPS)
     assert torch.isnan(model.lpips(torch.rand(1, 3, 16, 16), torch.rand(1, 3, 16, 16)))
-    assert not any("lpips" in k for k in model.state_dict())
+    assert not any("lpips" in k or "psnr" in k for k in model.state_dict())
     assert model.scene_units_per_metre == 2.0
+    # PSNR and SSIM are torchmetrics' own, built on the first call
+    assert isinstance(model.psnr, LazyPSNR)
+    a, b = torch.rand(1, 3, 16, 16), torch.rand(1, 3, 16, 16)
+    mse = float(((a - b) ** 2).mean())
+    assert float(model.psnr(a, b)) == pytest.approx(-10 * np.log10(mse), rel=1e-5)
+    from torchmetrics.functional import structural_similarity_index_measure
+
+    assert float(model.ssim(a, b)) == pytest.approx(float(structural_similarity_index_measure(a, b)))
+
+
+def test_a_render_can_take_fewer_samples_per_ray():
+    """``RenderRequest.samples_per_ray`` renders with its own counts through a separate sampler; the trained one and
+    the training counts are untouched."""
+    from nerfstudio.cameras.rays import RayBundle
+
+    from lerftogo_method.lerftogo_model import RenderRequest
+
+    model = _tiny_model()
+    model.eval()
+    own = model.proposal_sampler
+    trained = (*own.num_proposal_samples_per_ray, own.num_nerf_samples_per_ray)
+    assert model.sampler_for(None) is own and model.sampler_for(trained) is own
+    fewer = model.sampler_for((8, 4, 6))
+    assert fewer is not own and model.sampler_for((8, 4, 6)) is fewer  # built once
+    assert (tuple(fewer.num_proposal_samples_per_ray), fewer.num_nerf_samples_per_ray) == ((8, 4), 6)
+    assert not fewer.training
+    with pytest.raises(ValueError, match="3 positive counts"):
+        model.sampler_for((8, 4))
+    seen = []
+    forward = model.field.forward
+
+    def spy(ray_samples, compute_normals=False):
+        seen.append(int(ray_samples.shape[-1]))
+        return forward(ray_samples, compute_normals=compute_normals)
+
+    model.field.forward = spy
+    h, w = 3, 4
+    bundle = RayBundle(origins=torch.zeros(h, w, 3), directions=torch.nn.functional.normalize(torch.rand(h, w, 3) + 0.1, dim=-1),
+                       pixel_area=torch.ones(h, w, 1), camera_indices=torch.zeros(h, w, 1, dtype=torch.long))
+    out = model.render_camera(bundle, RenderRequest(samples_per_ray=(8, 4, 6)))
+    assert out["depth"].shape == (h, w, 1) and seen == [6]
+    model.render_camera(bundle)
+    assert seen == [6, trained[-1]]
+    assert (*own.num_proposal_samples_per_ray, own.num_nerf_samples_per_ray) == trained
+
+
+def test_building_the_model_does_not_import_torchmetrics():
+    """A query start loads a trained model and never evaluates an image metric: torchmetrics (seconds to import)
+    stays out until a metric is called."""
+    import subprocess
+    import sys
+
+    code = ("import sys, torch\n"
+            "from nerfstudio.data.scene_box import SceneBox\n"
+            "from lerftogo_method.lerftogo_model import LerfTogoModelConfig\n"
+            "cfg = LerfTogoModelConfig(num_levels=4, max_res=64, log2_hashmap_size=12, large_heads=False)\n"
+            "m = cfg.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=4, metadata={})\n"
+            "print(sorted(n for n in sys.modules if n.startswith('torchmetrics')))\n"
+            "m.psnr(torch.rand(1, 3, 8, 8), torch.rand(1, 3, 8, 8))\n"
+            "print(hasattr(sys.modules['torchmetrics'], '__version__'), 'stand-in' in (sys.modules['torchmetrics.image'].__doc__ or ''))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.strip().splitlines()
+    assert lines[-2] == "[]"
+    assert lines[-1] == "True False"  # the real torchmetrics after the first metric call, not a stand-in
 
 
 def test_every_scene_contraction_is_the_fast_one_with_the_same_values():
