@@ -432,6 +432,10 @@ def test_proposals_on_a_box_close_across_its_narrow_side():
                                atol=1e-12)
     assert np.all(res.alignment >= math.cos(math.atan(cfg.friction_coef)) - 1e-9)
     np.testing.assert_array_equal(cfg.setup().propose_detailed(pts, nrm, lab == 1).grasps, res.grasps)  # seeded
+    for workers in (1, 3):  # the seeds' threads change nothing
+        other = replace(cfg, workers=workers).setup().propose_detailed(pts, nrm, lab == 1)
+        np.testing.assert_array_equal(other.grasps, res.grasps)
+        np.testing.assert_array_equal(other.seed_index, res.seed_index)
 
 
 def test_the_confidence_prefers_grasps_that_balance_the_object():

@@ -47,6 +47,8 @@ Everything is in the world frame (metres): ``up`` and ``table_height`` describe 
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Optional, Sequence, Tuple
 
@@ -88,6 +90,8 @@ class AntipodalConfig:
     """One seed per occupied voxel of this side on the object."""
     max_seeds: int = 500
     """Seeds beyond this are subsampled uniformly (seeded), keeping every part's share of the voxels."""
+    workers: Optional[int] = None
+    """Threads the seeds are shared among (None: one per CPU core); the proposals do not depend on it."""
     frame_radius: float = 0.015
     """Object points within this of a seed give its local principal axes."""
     closing_angles: int = 4
@@ -287,17 +291,25 @@ class AntipodalProposer:
         runs = scene.object_tree.query_ball_point(points[seeds], r=scene.run_radius, workers=-1)
 
         centroid = points[obj_idx].mean(axis=0)  # the weight's point of application, as far as the cloud tells
-        rows, seed_of, aligns, contacts, confirms, balances = [], [], [], [], [], []
-        for s, fr, rp in zip(seeds, frames, runs):
+
+        def at_seed(job):
+            s, fr, rp = job
             p0 = points[s]
             local = points[obj_idx[fr]] - p0
             major = np.linalg.eigh(local.T @ local)[1][:, 2] if len(local) >= 3 else np.array([1.0, 0.0, 0.0])
             xs, ys = self._orientations(major, p0, up)
             if len(xs) == 0 or not rp:
-                continue
+                return None
             near = np.asarray(scene.fine_tree.query_ball_point(p0, r=scene.near_radius), np.int64)
             far = np.asarray(scene.coarse_tree.query_ball_point(p0, r=scene.far_radius), np.int64)
-            out = self._at_seed(p0, xs, ys, _unit(major), scene, scene.object_rows[np.asarray(rp, np.int64)], near, far, up, h)
+            return self._at_seed(p0, xs, ys, _unit(major), scene, scene.object_rows[np.asarray(rp, np.int64)], near, far, up, h)
+
+        rows, seed_of, aligns, contacts, confirms, balances = [], [], [], [], [], []
+        # Seeds are independent and numpy releases the GIL in their array work: threads, results in seed order.
+        workers = max(1, min(cfg.workers or (os.cpu_count() or 1), len(seeds)))
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            outs = list(pool.map(at_seed, zip(seeds, frames, runs))) if workers > 1 else [at_seed(j) for j in zip(seeds, frames, runs)]
+        for s, out in zip(seeds, outs):
             if out is None:
                 continue
             R, t, width, depth, align, contact, is_tip, confirmed = out
