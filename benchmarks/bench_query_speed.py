@@ -86,14 +86,14 @@ def main() -> None:
             if rc != 0:
                 sys.exit(f"lerftogo-grasp failed (exit {rc}):\n{log.read_text()[-3000:]}")
             queries.append(dt)
-            stages.append(json.loads((q / "grasps.json").read_text()).get("timings", {}))
+            stages.append(json.loads((q / "grasps.json").read_text()).get("timings_s", {}))
             if args.baseline_pythonpath is not None:
                 b = Path(tmp) / f"baseline{i}"
                 dt, rc = _run(grasp + [str(b)], log, pythonpath=args.baseline_pythonpath)
                 if rc != 0:
                     sys.exit(f"the baseline lerftogo-grasp failed (exit {rc}):\n{log.read_text()[-3000:]}")
                 baseline.append(dt)
-                baseline_stages.append(json.loads((b / "grasps.json").read_text()).get("timings", {}))
+                baseline_stages.append(json.loads((b / "grasps.json").read_text()).get("timings_s", {}))
     load_after = os.getloadavg()
     export_s, query_s = statistics.median(exports), statistics.median(queries)
     stage_s = {k: statistics.median(s.get(k, 0.0) for s in stages) for k in stages[-1]}
