@@ -26,6 +26,7 @@ import torch
 from jaxtyping import Bool, Float
 
 from grasping.scene import PointRelevancy, SceneView, VirtualCamera
+from lerftogo_method.lerftogo_model import INFERENCE_SAMPLES_PER_RAY
 from robot.hardware.camera import CameraIntrinsics
 from robot.hardware.transforms import opencv_to_opengl, opengl_to_opencv
 from grasping.scene_cloud import CACHE_FILE as CLOUD_CACHE_FILE
@@ -48,11 +49,9 @@ class NerfSceneConfig:
     workspace_half_extent: Tuple[float, float] = (0.35, 0.35)
     """Default grasping box around the capture's centre (x, y half sizes, metres)."""
     workspace_height: Tuple[float, float] = (-0.01, 0.35)
-    samples_per_ray: Optional[Tuple[int, ...]] = (32, 16, 16)
+    samples_per_ray: Optional[Tuple[int, ...]] = INFERENCE_SAMPLES_PER_RAY
     """Samples per ray of the model's two proposal passes and of its field in every render here (None: the trained
-    counts, 96, 48 and 32 for both profiles). Measured on the demo's Mugs model, six orbit views around the white
-    mug against the meshes: median depth error 2.77 mm and 6.8 % of the pixels more than 1 cm off with the trained
-    counts, 2.80 mm and 7.0 % with these, 1.8x faster; (16, 8, 8): 3.01 mm and 8.4 %."""
+    counts)."""
 
     def setup(self, config_path: Path) -> "NerfScene":
         return self._target(self, Path(config_path))

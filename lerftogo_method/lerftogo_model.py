@@ -173,6 +173,13 @@ depth ranking then pulls that density towards the cameras, and most seeds ended 
 cpu-fast, seeds 0-3: 4 of 4 collapsed; at 2 m none did)."""
 
 
+INFERENCE_SAMPLES_PER_RAY: Tuple[int, int, int] = (32, 16, 16)
+"""Samples per ray of the two proposal passes and of the field for the renders that serve a user (the grasping
+stage's views, the viewer), against 96, 48 and 32 in training (both profiles). Measured on the demo's Mugs model,
+six orbit views around the white mug against the meshes: median depth error 2.77 mm and 6.8 % of the pixels more
+than 1 cm off with the trained counts, 2.80 mm and 7.0 % with these, 1.8x faster; (16, 8, 8): 3.01 mm and 8.4 %."""
+
+
 @dataclass
 class LerfTogoModelConfig(NerfactoModelConfig):
     _target: Type = field(default_factory=lambda: LerfTogoModel)
@@ -217,6 +224,9 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     """Rays (or points) per batch through the language heads at inference."""
     language_samples_per_ray: int = 8
     """In training, the language field runs on each ray's this many highest-weight samples only (0 = all)."""
+    viewer_samples_per_ray: Optional[Tuple[int, ...]] = INFERENCE_SAMPLES_PER_RAY
+    """Samples per ray of the viewer's renders (its frames and the query box); None: the trained counts. Eval
+    images and ``ns-render`` keep the trained counts."""
 
 
 class LerfTogoModel(NerfactoModel):
@@ -324,12 +334,15 @@ class LerfTogoModel(NerfactoModel):
         return torch.cat([lf.dino(lf.grid_features(c)) for c in pts.split(self.config.language_chunk)]) if len(pts) \
             else torch.zeros(0, lf.config.dino_dim, device=self.device)
 
-    def _relevancy_fn(self, feats: Tensor, weights: Optional[Tensor], positive: Tensor) -> Callable[[float, Optional[Tensor]], Tensor]:
+    def _relevancy_fn(self, feats: Tensor, weights: Optional[Tensor], positives: Tensor) -> Callable[[float, Optional[Tensor]], Tensor]:
         """``(scale, index) -> relevancy`` of the rays (features (R, k, F) and weights (R, k, 1)) or points
-        (features (N, F), ``weights`` None) ``index`` (all when None), in batches of ``language_chunk``."""
+        (features (N, F), ``weights`` None) ``index`` (all when None), in batches of ``language_chunk``: (n,) for one
+        positive embedding (D,), (P, n) for several (P, D), which share each batch's CLIP head."""
         lf = self.language_field
         assert lf is not None
         negatives = self._negatives()
+        single = positives.dim() == 1
+        pos = positives[None] if single else positives
 
         def at(scale: float, index: Optional[Tensor]) -> Tensor:
             f = feats if index is None else feats[index.to(feats.device)]
@@ -342,8 +355,9 @@ class LerfTogoModel(NerfactoModel):
                     emb = render_clip_head(w[i: i + self.config.language_chunk], lf.clip_head(fc, scale_m))
                 else:
                     emb = lf.clip(fc, scale_m)
-                out.append(relevancy(emb, positive, negatives))
-            return torch.cat(out) if out else torch.zeros(0, device=feats.device)
+                out.append(torch.stack([relevancy(emb, p, negatives) for p in pos]))
+            rel = torch.cat(out, dim=1) if out else torch.zeros(len(pos), 0, device=feats.device)
+            return rel[0] if single else rel
 
         return at
 
@@ -377,14 +391,8 @@ class LerfTogoModel(NerfactoModel):
         if len(pts) == 0 or not len(phrases) or not len(scales):
             return out
         feats = torch.cat([lf.grid_features(c) for c in pts.split(self.config.language_chunk)])
-        positives, negatives = self._encode(list(phrases)), self._negatives()
-        for j, scale in enumerate(scales):
-            for i in range(0, len(pts), self.config.language_chunk):
-                fc = feats[i: i + self.config.language_chunk]
-                emb = lf.clip(fc, torch.full((len(fc), 1), float(scale), device=fc.device))
-                for k, positive in enumerate(positives):
-                    out[k, i: i + len(fc), j] = relevancy(emb, positive, negatives)
-        return out
+        at = self._relevancy_fn(feats, None, self._encode(list(phrases)))
+        return torch.stack([at(float(scale), None) for scale in scales], dim=-1)
 
     def language_active(self) -> bool:
         return self.language_field is not None and (not self.training or self.config.schedule.language_active(self.step))
@@ -435,8 +443,10 @@ class LerfTogoModel(NerfactoModel):
         """What a nerfstudio camera render (viewer, ``ns-render``, eval images) adds: the current query's
         relevancy, and the DINO colours while a viewer shows them; geometry only otherwise."""
         q = self._query
-        return RenderRequest(dino_pca=self.language_field is not None and self.viewer_attached(), phrases=q.phrases,
-                               part_of_object=q.part_of_object)
+        viewer = self.viewer_attached()
+        return RenderRequest(dino_pca=self.language_field is not None and viewer, phrases=q.phrases,
+                             part_of_object=q.part_of_object,
+                             samples_per_ray=self.config.viewer_samples_per_ray if viewer else None)
 
     @torch.no_grad()
     def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle: RayBundle) -> Dict[str, Tensor]:

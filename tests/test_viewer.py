@@ -191,6 +191,11 @@ def test_renders_compute_language_only_when_asked_and_only_where_asked():
     model.set_positives(["blue mug", "handle"], part_of_object=True)
     with torch.no_grad():
         assert set(model.get_outputs_for_camera(camera)) == {"rgb", "accumulation", "depth", "relevancy_0", "relevancy_1"}
+    # Eval images keep the trained sample counts; the viewer's frames take the inference ones.
+    assert model.default_language_request().samples_per_ray is None
+    model.viewer_query.text.gui_handle = object()  # what a viewer's install leaves
+    request = model.default_language_request()
+    assert request.samples_per_ray == model.config.viewer_samples_per_ray == (32, 16, 16) and request.dino_pca
 
 
 def test_a_view_where_no_ray_hits_returns_the_same_keys_as_zeros():
