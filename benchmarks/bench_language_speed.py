@@ -20,9 +20,11 @@ part of setup and is not timed.
 trained model instead. Either way a breakdown of the render follows, each kind ``--render-repeats``
 times (median): geometry only (what ``ns-export`` and the scene cloud need), geometry + DINO, the
 query with the 30-scale search on a ray subsample (the default), the same search on every ray (how it
-was done before), and the viewer's ``object; part`` query with the part conditioned on the object; then both
+was done before), and the ``object; part`` query with the part conditioned on the object; then both
 queries again with the scale search reading every sample of a ray instead of its
-``scale_search_samples_per_ray`` heaviest (before that setting existed), and whether the chosen scales agree.
+``scale_search_samples_per_ray`` heaviest (before that setting existed), and whether the chosen scales agree;
+last, geometry and the ``object; part`` query (with the DINO colours) as the viewer renders them, at its
+``viewer_samples_per_ray``.
 """
 
 from __future__ import annotations
@@ -103,6 +105,11 @@ def render_breakdown(model, camera, query: str, part: str, repeats: int, device:
         model.config.scale_search_rays = search_rays
     out["object_part_s"] = median(lambda: model.render_camera(bundle, RenderRequest(phrases=(query, part), part_of_object=True)))
     chosen = dict(model.chosen_scales)
+    viewer = model.config.viewer_samples_per_ray
+    out["viewer_geometry_s"] = median(lambda: model.render_camera(bundle, RenderRequest(samples_per_ray=viewer)))
+    out["viewer_object_part_s"] = median(lambda: model.render_camera(
+        bundle, RenderRequest(phrases=(query, part), part_of_object=True, dino_pca=True, samples_per_ray=viewer)))
+    out["viewer_same_scales"] = float(chosen == dict(model.chosen_scales))
     search_samples = model.config.scale_search_samples_per_ray
     model.config.scale_search_samples_per_ray = 0  # the search reads every sample the render reads
     try:
@@ -125,6 +132,10 @@ def _breakdown_rows(table, breakdown: Dict[str, float], size: str, query: str, p
     table.add_row(f"render {size} s, '{query}; {part}', search on all samples per ray (before)",
                   f"{breakdown['object_part_search_all_samples_s']:.2f}")
     table.add_row("same chosen scales either way", "yes" if breakdown["same_scales_as_searching_all_samples"] else "no")
+    table.add_row(f"render {size} s, geometry only, the viewer's samples per ray", f"{breakdown['viewer_geometry_s']:.2f}")
+    table.add_row(f"render {size} s, '{query}; {part}' + DINO colours as the viewer renders it (its samples per ray)",
+                  f"{breakdown['viewer_object_part_s']:.2f}")
+    table.add_row("the viewer's chosen scales = the trained counts' ones", "yes" if breakdown["viewer_same_scales"] else "no")
 
 
 def _loaded_model_main(args) -> None:

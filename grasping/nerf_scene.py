@@ -137,6 +137,12 @@ class NerfScene:
         return [i["query"] for i in m["instances"] if i.get("kind") not in ("background", "table") and i.get("query")]
 
     # -- rendering ----------------------------------------------------------------------------
+    @property
+    def render_settings(self) -> Dict[str, object]:
+        """What a render here depends on beside the checkpoint and the camera (the cached scene cloud's stamp)."""
+        return {"samples_per_ray": list(self.config.samples_per_ray or ()),
+                "accumulation_threshold": self.config.accumulation_threshold}
+
     @torch.no_grad()
     def render(self, camera: VirtualCamera, phrases: Sequence[str] = (), with_dino: bool = True) -> SceneView:
         from lerftogo_method.lerftogo_model import RenderRequest

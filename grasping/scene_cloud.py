@@ -262,11 +262,15 @@ def _jsonable(obj):
     return obj
 
 
-def cloud_stamp(source: Path, config: SceneCloudConfig) -> str:
-    """What a cached cloud was made from: the source file's identity and the settings."""
+def cloud_stamp(source: Path, config: SceneCloudConfig, render: Optional[dict] = None) -> str:
+    """What a cached cloud was made from: the source file's identity, the settings and the scene's own render
+    settings (``render``: a NeRF's samples per ray, its opacity threshold)."""
     st = Path(source).stat()
-    return json.dumps({"format": CACHE_FORMAT, "source": str(Path(source).resolve()), "size": st.st_size,
-                       "mtime_ns": st.st_mtime_ns, "config": _jsonable(config)}, sort_keys=True)
+    stamp = {"format": CACHE_FORMAT, "source": str(Path(source).resolve()), "size": st.st_size,
+             "mtime_ns": st.st_mtime_ns, "config": _jsonable(config)}
+    if render is not None:
+        stamp["render"] = _jsonable(render)
+    return json.dumps(stamp, sort_keys=True)
 
 
 def _read(cache: Path, stamp: str) -> Optional[SceneCloud]:
@@ -304,7 +308,8 @@ def cached_scene_cloud(scene: GraspScene, config: Optional[SceneCloudConfig] = N
     cfg = config or SceneCloudConfig()
     cache = cache if cache is not None else getattr(scene, "cloud_cache_path", None)
     source = source if source is not None else getattr(scene, "cloud_source_path", None)
-    stamp = cloud_stamp(source, cfg) if cache is not None and source is not None and Path(source).exists() else None
+    stamp = cloud_stamp(source, cfg, getattr(scene, "render_settings", None)) \
+        if cache is not None and source is not None and Path(source).exists() else None
     if stamp is not None and Path(cache).is_file():
         cloud = _read(Path(cache), stamp)
         if cloud is not None:

@@ -177,6 +177,15 @@ def test_cloud_is_cached_beside_its_source_and_rebuilt_when_stale(tmp_path: Path
     assert not loaded and scene.renders == 3 * renders
     _, loaded = cached_scene_cloud(scene)
     assert loaded
+    # The scene's own render settings (a NeRF's samples per ray): rebuilt when they change.
+    scene.render_settings = {"samples_per_ray": [32, 16, 16]}
+    _, loaded = cached_scene_cloud(scene)
+    assert not loaded and scene.renders == 4 * renders
+    _, loaded = cached_scene_cloud(scene)
+    assert loaded
+    scene.render_settings = {"samples_per_ray": [96, 48, 32]}
+    _, loaded = cached_scene_cloud(scene)
+    assert not loaded
     # A damaged cache file is rebuilt, not trusted.
     scene.cloud_cache_path.write_bytes(b"not a cloud")
     _, loaded = cached_scene_cloud(scene)
