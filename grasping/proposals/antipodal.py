@@ -173,7 +173,7 @@ class AntipodalProposals:
     contact: Float[np.ndarray, "G"]
     confirmed: Bool[np.ndarray, "G"]
     """The points' normals pass the friction test (not a face contact alone)."""
-    balance: Optional[Float[np.ndarray, "G"]] = None
+    balance: Float[np.ndarray, "G"]
     """``1 - lever / lever_scale`` per grasp (see ``AntipodalConfig.balance_weight``)."""
 
 
@@ -272,7 +272,8 @@ class AntipodalProposer:
         normals = None if normals is None else _unit(np.asarray(normals, dtype=np.float64))
         up = _unit(np.asarray(cfg.up, dtype=np.float64))
         h = float(cfg.table_height)
-        empty = AntipodalProposals(empty_grasps(), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, bool))
+        empty = AntipodalProposals(empty_grasps(), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, bool),
+                                   np.zeros(0))
         if len(points) == 0:
             return empty
         band = self.table_band(points, up, h)
