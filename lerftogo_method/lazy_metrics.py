@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import sys
 import types
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
 import torch
+
+from lerftogo_method.module_stand_ins import modules_replaced
 
 ALEXNET_WEIGHTS = "alexnet-owt-7be5be79.pth"
 
@@ -94,19 +95,13 @@ _STAND_INS: dict = {
 def lazy_image_metrics() -> Iterator[None]:
     """While active, ``import torchmetrics...`` of the metrics above finds the stand-ins (for Nerfacto's set-up);
     the real modules, imported or not, are back in place afterwards."""
-    saved = {name: sys.modules.get(name) for name in _STAND_INS}
+    stubs = {}
     for name, attributes in _STAND_INS.items():
         stub = types.ModuleType(name, "lazy stand-in (lerftogo_method.lazy_metrics)")
         stub.__dict__.update(attributes)
         stub.__path__ = []  # a package, so that its submodules resolve to the stubs above
-        sys.modules[name] = stub
+        stubs[name] = stub
     for parent, child in (("torchmetrics", "functional"), ("torchmetrics", "image"), ("torchmetrics.image", "lpip")):
-        setattr(sys.modules[parent], child, sys.modules[f"{parent}.{child}"])
-    try:
+        setattr(stubs[parent], child, stubs[f"{parent}.{child}"])
+    with modules_replaced(stubs):
         yield
-    finally:
-        for name, module in saved.items():
-            if module is None:
-                sys.modules.pop(name, None)
-            else:
-                sys.modules[name] = module

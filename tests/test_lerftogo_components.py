@@ -158,6 +158,24 @@ def test_a_render_can_take_fewer_samples_per_ray():
     assert (*own.num_proposal_samples_per_ray, own.num_nerf_samples_per_ray) == trained
 
 
+def test_modules_replaced_restores_what_was_there():
+    """A stand-in is visible only inside the block; a name that was absent is absent again, one that was present
+    maps to its own module again."""
+    import sys
+    import types
+
+    from lerftogo_method.module_stand_ins import modules_replaced
+
+    absent, present = "lerftogo_no_such_module", "json"
+    real_json = __import__(present)
+    stand_ins = {absent: types.ModuleType(absent), present: types.ModuleType(present)}
+    with modules_replaced(stand_ins):
+        assert __import__(absent) is stand_ins[absent]
+        assert __import__(present) is stand_ins[present]
+    assert absent not in sys.modules
+    assert sys.modules[present] is real_json
+
+
 def test_building_the_model_does_not_import_torchmetrics():
     """A query start loads a trained model and never evaluates an image metric: torchmetrics (seconds to import)
     stays out until a metric is called."""

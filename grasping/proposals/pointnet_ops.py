@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import importlib.resources
 import math
-import sys
 import types
 from typing import Iterator, Optional
 
@@ -23,6 +22,8 @@ import numpy as np
 import torch
 from jaxtyping import Float, Int
 from scipy.spatial import cKDTree
+
+from lerftogo_method.module_stand_ins import modules_replaced
 
 __all__ = ["PointNetConv", "fps", "global_max_pool", "knn_interpolate", "radius", "stand_in_modules"]
 
@@ -135,13 +136,5 @@ def stand_in_modules() -> Iterator[None]:
             __import__(name)
         except ImportError:
             stand_ins[name] = module
-    saved = {name: sys.modules.get(name) for name in stand_ins}
-    sys.modules.update(stand_ins)
-    try:
+    with modules_replaced(stand_ins):
         yield
-    finally:
-        for name, module in saved.items():
-            if module is None:
-                sys.modules.pop(name, None)
-            else:
-                sys.modules[name] = module
