@@ -5,7 +5,9 @@
 Runs, as a user would, each as its own process: ``lerftogo-grasp --load-config M --query Q`` once to build
 the scene cloud cached beside the checkpoint (the "first query"), then, ``--repeats`` times and
 alternately, ``ns-export pointcloud --load-config M --num-points 20000 --normal-method open3d`` and the
-same ``lerftogo-grasp`` query again (the "second query onwards"), so machine noise hits both alike.
+same ``lerftogo-grasp`` query again (the "second query onwards"), so machine noise hits both alike. Then one
+``lerftogo-grasp --queries`` session asks the query ``--repeats + 1`` times in one process (the model loaded once):
+its queries after the first are the interactive figure.
 Reports the median walls, their ratio, the query's stages (from its ``grasps.json``) and the load average
 before and after (``os.getloadavg``: other processes on the machine share its cores). ``--baseline-pythonpath
 DIR`` (a checkout of an earlier version) adds that version's query to every round, for a before/after in
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import statistics
 import subprocess
@@ -94,12 +97,25 @@ def main() -> None:
                     sys.exit(f"the baseline lerftogo-grasp failed (exit {rc}):\n{log.read_text()[-3000:]}")
                 baseline.append(dt)
                 baseline_stages.append(json.loads((b / "grasps.json").read_text()).get("timings_s", {}))
+        session = Path(tmp) / "session"
+        listing = Path(tmp) / "queries.txt"
+        listing.write_text((args.query + "\n") * (args.repeats + 1))
+        console.print(f"one lerftogo-grasp --queries session: the query {args.repeats + 1} times")
+        session_log = Path(tmp) / "session.txt"
+        _, rc = _run([_bin("lerftogo-grasp"), "--load-config", str(config), "--queries", str(listing), "--output", str(session)],
+                     session_log)
+        if rc != 0:
+            sys.exit(f"lerftogo-grasp --queries failed (exit {rc}):\n{session_log.read_text()[-3000:]}")
+        session_walls = [float(x) for x in re.findall(r"query \d+ took ([0-9.]+) s", session_log.read_text())]
     load_after = os.getloadavg()
     export_s, query_s = statistics.median(exports), statistics.median(queries)
     stage_s = {k: statistics.median(s.get(k, 0.0) for s in stages) for k in stages[-1]}
     results = {"model": str(config), "query": args.query, "first_query_s": first_s, "export_s": exports, "query_s": queries,
                "median_export_s": export_s, "median_query_s": query_s, "ratio_query_over_export": query_s / export_s,
-               "query_stages_s": stage_s, "loadavg_before": load_before, "loadavg_after": load_after}
+               "query_stages_s": stage_s, "session_query_s": session_walls,
+               "median_session_query_s": statistics.median(session_walls[1:]),
+               "ratio_session_query_over_export": statistics.median(session_walls[1:]) / export_s,
+               "loadavg_before": load_before, "loadavg_after": load_after}
     if baseline:
         results.update(baseline_query_s=baseline, median_baseline_query_s=statistics.median(baseline),
                        ratio_baseline_over_export=statistics.median(baseline) / export_s,
@@ -113,6 +129,9 @@ def main() -> None:
     table.add_row("ratio query / export", f"{query_s / export_s:.2f}x")
     for k, v in stage_s.items():
         table.add_row(f"  query stage: {k}", f"{v:.1f}")
+    table.add_row("lerftogo-grasp --queries, query 1 (model loaded before)", f"{session_walls[0]:.1f}")
+    table.add_row("lerftogo-grasp --queries, later queries", f"{results['median_session_query_s']:.1f}")
+    table.add_row("ratio later --queries query / export", f"{results['ratio_session_query_over_export']:.2f}x")
     if baseline:
         table.add_row("baseline lerftogo-grasp (same rounds)", f"{results['median_baseline_query_s']:.1f}")
         table.add_row("ratio baseline / export", f"{results['ratio_baseline_over_export']:.2f}x")

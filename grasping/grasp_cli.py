@@ -5,20 +5,24 @@ Examples::
     lerftogo-grasp --load-config outputs/mugs/lerftogo-cpu/RUN/config.yml --query "blue mug; handle" --output grasps/
     lerftogo-grasp --scene-gt outputs/mugs --query "blue mug; handle" --output grasps/
     lerftogo-grasp --scene-gt outputs/pasta --task "uncork the wine" --output grasps/   # LLM picks object; part
+    lerftogo-grasp --load-config outputs/.../config.yml --queries - --output grasps/    # one query per line, typed
 
 Writes ``grasps.npy`` (N, 17, best first), ``grasps.json`` (query, score parts, timings, provenance),
-``scene_relevancy.ply``, ``object_mask.ply`` and ``top_down.png`` into ``--output``.
-Exit status: 0 with grasps; 1 when the object is not found, no grasp exists, the LLM fails or the
-results cannot be written (a full disk: nothing is left behind); 2 on bad input, the output folder's
+``scene_relevancy.ply``, ``object_mask.ply`` and ``top_down.png`` into ``--output``; with ``--queries``, into
+``--output/NN-object-part/`` for the NN-th query, the model and scene cloud loaded once for all of them.
+Exit status: 0 with grasps (for every query); 1 when the object is not found, no grasp exists, the LLM fails or
+the results cannot be written (a full disk: nothing is left behind); 2 on bad input, the output folder's
 writability included (checked before any work); 130 when interrupted.
 """
 
 from __future__ import annotations
 
+import re
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Literal, Optional, Sequence, Tuple
+from typing import Iterator, List, Literal, Optional, Sequence, Tuple
 
 import tyro
 from rich.console import Console
@@ -29,7 +33,7 @@ from grasping.grasp_query import GraspQueryConfig, NoGraspError
 from grasping.object_extraction import ObjectNotFoundError
 from robot.cli_exit import EXIT_BAD_INPUT, EXIT_FAILURE, exit_with
 
-__all__ = ["GraspCliArgs", "entrypoint", "main"]
+__all__ = ["GraspCliArgs", "entrypoint", "main", "query_folder"]
 
 
 @dataclass
@@ -42,6 +46,9 @@ class GraspCliArgs:
     """Output folder of lerftogo-sim-capture: query its ground truth (oracle rules, no NeRF)."""
     query: Optional[str] = None
     """'object; part', e.g. 'mug; handle'."""
+    queries: Optional[Path] = None
+    """A file of queries, one 'object; part' per line ('-': standard input, read line by line as typed; blank lines
+    and '#' comments skipped). The model loads once; query NN writes into OUTPUT/NN-object-part/."""
     task: Optional[str] = None
     """A task in words ('uncork the wine'): an LLM chooses the object and part (see lerftogo-task)."""
     objects: Optional[str] = None
@@ -85,8 +92,8 @@ def resolve_query(args: GraspCliArgs, scene_objects: List[str], console: Console
     """(object, part, llm provenance) from --query or --task."""
     from lerftogo_method.query_text import parse_object_part
 
-    if (args.query is None) == (args.task is None):
-        raise ValueError("give exactly one of --query 'object; part' or --task 'what to do'")
+    if sum(x is not None for x in (args.query, args.task, args.queries)) != 1:
+        raise ValueError("give exactly one of --query 'object; part', --queries FILE or --task 'what to do'")
     if args.query is not None:
         obj, part = parse_object_part(args.query)
         return obj, part, None
@@ -112,11 +119,54 @@ def resolve_query(args: GraspCliArgs, scene_objects: List[str], console: Console
                                     "model": config.model, "num_valid": plan.num_valid, "num_samples": plan.num_samples}
 
 
+def _query_lines(source: Path) -> Iterator[str]:
+    """Queries of a ``--queries`` file (``-``: standard input, yielded as each line arrives, with a prompt on a
+    terminal); blank lines and ``#`` comments are skipped."""
+    def lines() -> Iterator[str]:
+        if str(source) != "-":
+            yield from Path(source).read_text().splitlines()
+            return
+        while True:
+            if sys.stdin.isatty():
+                print("query ('object; part', Ctrl-D ends)> ", end="", flush=True)
+            line = sys.stdin.readline()
+            if not line:
+                return
+            yield line
+
+    for line in lines():
+        text = line.split("#", 1)[0].strip()
+        if text:
+            yield text
+
+
+def query_folder(output: Path, index: int, obj: str, part: str) -> Path:
+    """``OUTPUT/NN-object-part`` for the ``index``-th (1-based) query of ``--queries``."""
+    slug = re.sub(r"[^a-z0-9]+", "-", f"{obj} {part}".lower()).strip("-")[:60] or "query"
+    return Path(output) / f"{index:02d}-{slug}"
+
+
+def _print_result(console: Console, result, top_k: int, out: Path) -> None:
+    table = Table(title=f"top {min(top_k, len(result.grasps))} of {len(result.grasps)} grasps")
+    for col in ("rank", "score", "semantic", "geometric", "points", "width (mm)", "centre (m)"):
+        table.add_column(col, justify="right")
+    r = result.ranked
+    for i in range(min(top_k, len(result.grasps))):
+        g = result.grasps[i]
+        table.add_row(str(i + 1), f"{r.score[i]:.3f}", f"{r.semantic[i]:.3f}", f"{r.geometric[i]:.3f}", str(int(r.num_points[i])),
+                      f"{g[1] * 1000:.0f}", " ".join(f"{x:+.3f}" for x in g[13:16]))
+    console.print(table)
+    stages = ", ".join(f"{k.removesuffix('_s').replace('_', ' ')} {v:.1f} s" for k, v in result.timings.items() if "." not in k)
+    console.print(f"{escape(stages)}; written to {escape(str(out))}", highlight=False, soft_wrap=True)
+
+
 def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
     from grasping.grasp_export import ResultWriteError, check_destination, write_grasp_result
     from grasping.grasp_query import run_grasp_query
+    from grasping.scene_cloud import cached_scene_cloud
     from grasping.task_planner import LLMPlannerError
     from grasping.ranking import RankingConfig
+    from lerftogo_method.query_text import parse_object_part
 
     console = console or Console(width=120)
     err = Console(width=120, stderr=True)
@@ -132,18 +182,20 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
         return fail(str(e), EXIT_BAD_INPUT)
     if not 0.0 <= args.semantic_weight <= 1.0:
         return fail(f"--semantic-weight must lie in [0, 1], got {args.semantic_weight}", EXIT_BAD_INPUT)
+    if sum(x is not None for x in (args.query, args.task, args.queries)) != 1:
+        return fail("give exactly one of --query 'object; part', --queries FILE or --task 'what to do'", EXIT_BAD_INPUT)
     if args.query is not None:  # a malformed query fails before the (slow) scene is loaded
         try:
-            from lerftogo_method.query_text import parse_object_part
-
             parse_object_part(args.query)
         except ValueError as e:
             return fail(str(e), EXIT_BAD_INPUT)
+    if args.queries is not None and str(args.queries) != "-" and not Path(args.queries).is_file():
+        return fail(f"--queries {args.queries} is not a file (give '-' to type the queries)", EXIT_BAD_INPUT)
     t0 = time.perf_counter()
     try:
         with console.status("loading the scene"):
             scene = _load_scene(args)
-        obj, part, llm = resolve_query(args, scene.object_names(), console)
+        first = None if args.queries is not None else resolve_query(args, scene.object_names(), console)
     except (ValueError, FileNotFoundError) as e:
         return fail(str(e), EXIT_BAD_INPUT)
     except LLMPlannerError as e:
@@ -154,40 +206,57 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
     config.extraction.all_instances = args.all_instances
     config.extraction.min_relevancy = args.min_relevancy
     config.cloud.max_views = args.cloud_max_views
-    console.print(f"scene [bold]{escape(scene.name)}[/bold] ({escape(scene.feature_source)}); query "
-                  f"[bold]{escape(obj)}; {escape(part)}[/bold]", highlight=False)
-    status = console.status("")
-    status.start()
-    try:
-        result = run_grasp_query(scene, obj, part, config, progress=lambda stage: status.update(stage.replace("_", " ")))
-    except (ObjectNotFoundError, NoGraspError) as e:
-        return fail(str(e), EXIT_FAILURE)
-    except ValueError as e:
-        return fail(str(e), EXIT_BAD_INPUT)
-    finally:
-        status.stop()
-    result.timings["load_scene_s"] = t_load
     provenance = {"load_config": str(args.load_config) if args.load_config else None,
-                  "scene_gt": str(args.scene_gt) if args.scene_gt else None, "planner": args.planner, "llm": llm}
-    try:
-        write_grasp_result(result, out, provenance=provenance, overwrite=args.overwrite)
-    except FileExistsError as e:  # appeared while the query ran
-        return fail(str(e), EXIT_BAD_INPUT)
-    except ResultWriteError as e:
-        return fail(str(e), EXIT_FAILURE)
+                  "scene_gt": str(args.scene_gt) if args.scene_gt else None, "planner": args.planner,
+                  "llm": first[2] if first else None}
 
-    table = Table(title=f"top {min(args.top_k, len(result.grasps))} of {len(result.grasps)} grasps")
-    for col in ("rank", "score", "semantic", "geometric", "points", "width (mm)", "centre (m)"):
-        table.add_column(col, justify="right")
-    r = result.ranked
-    for i in range(min(args.top_k, len(result.grasps))):
-        g = result.grasps[i]
-        table.add_row(str(i + 1), f"{r.score[i]:.3f}", f"{r.semantic[i]:.3f}", f"{r.geometric[i]:.3f}", str(int(r.num_points[i])),
-                      f"{g[1] * 1000:.0f}", " ".join(f"{x:+.3f}" for x in g[13:16]))
-    console.print(table)
-    stages = ", ".join(f"{k.removesuffix('_s').replace('_', ' ')} {v:.1f} s" for k, v in result.timings.items() if "." not in k)
-    console.print(f"{escape(stages)}; written to {escape(str(out))}", highlight=False, soft_wrap=True)
-    return 0
+    def one(obj: str, part: str, folder: Path, cloud, timings: dict) -> int:
+        console.print(f"scene [bold]{escape(scene.name)}[/bold] ({escape(scene.feature_source)}); query "
+                      f"[bold]{escape(obj)}; {escape(part)}[/bold]", highlight=False)
+        status = console.status("")
+        status.start()
+        try:
+            result = run_grasp_query(scene, obj, part, config, cloud=cloud,
+                                     progress=lambda stage: status.update(stage.replace("_", " ")))
+        except (ObjectNotFoundError, NoGraspError) as e:
+            return fail(str(e), EXIT_FAILURE)
+        except ValueError as e:
+            return fail(str(e), EXIT_BAD_INPUT)
+        finally:
+            status.stop()
+        result.timings.update(timings)
+        try:
+            write_grasp_result(result, folder, provenance=provenance, overwrite=args.overwrite)
+        except FileExistsError as e:  # appeared while the query ran
+            return fail(str(e), EXIT_BAD_INPUT)
+        except ResultWriteError as e:
+            return fail(str(e), EXIT_FAILURE)
+        _print_result(console, result, args.top_k, folder)
+        return 0
+
+    if first is not None:
+        return one(first[0], first[1], out, None, {"load_scene_s": t_load})
+    t1 = time.perf_counter()
+    with console.status("scene cloud"):
+        cloud = cached_scene_cloud(scene, config.cloud)[0]
+    timings = {"load_scene_s": t_load, "scene_cloud_s": time.perf_counter() - t1}  # once, for the first query
+    codes = []
+    for text in _query_lines(args.queries):
+        try:
+            obj, part = parse_object_part(text)
+        except ValueError as e:
+            codes.append(fail(str(e), EXIT_BAD_INPUT))
+            continue
+        t = time.perf_counter()
+        codes.append(one(obj, part, query_folder(out, len(codes) + 1, obj, part), cloud, timings))
+        console.print(f"query {len(codes)} took {time.perf_counter() - t:.1f} s", highlight=False)
+        timings = {}
+    if not codes:
+        return fail(f"--queries {args.queries} holds no query", EXIT_BAD_INPUT)
+    done = sum(c == 0 for c in codes)
+    if done < len(codes):
+        err.print(f"{done} of {len(codes)} queries gave grasps", highlight=False)
+    return 0 if done == len(codes) else max(codes)
 
 
 def entrypoint(argv: Optional[Sequence[str]] = None) -> None:

@@ -300,6 +300,38 @@ def test_cli_errors_are_one_sentence_and_leave_nothing(tools_capture: Path, tmp_
 
 
 @pytest.mark.slow
+def test_cli_queries_share_one_loaded_scene(tools_capture: Path, tmp_path: Path, monkeypatch, capsys):
+    """--queries: the scene and its cloud load once; each query has its own folder; a bad line or an absent object
+    is reported and the remaining queries still run."""
+    import io
+
+    from robot.hardware.grasp_row import load_grasps
+    from grasping.grasp_cli import GraspCliArgs, main, query_folder
+
+    listing = tmp_path / "queries.txt"
+    listing.write_text("# tools\nhammer; handle\n\nscrewdriver ;  handle  # the yellow one\n")
+    out = tmp_path / "batch"
+    assert main(GraspCliArgs(output=out, scene_gt=tools_capture, queries=listing)) == 0
+    folders = [query_folder(out, 1, "hammer", "handle"), query_folder(out, 2, "screwdriver", "handle")]
+    assert sorted(p.name for p in out.iterdir()) == ["01-hammer-handle", "02-screwdriver-handle"]
+    first, second = (load_grasps(f)[1] for f in folders)
+    assert first["query"] == "hammer; handle" and second["query"] == "screwdriver; handle"
+    assert len(load_grasps(folders[1])[0]) > 0
+    assert {"load_scene_s", "scene_cloud_s"} <= set(first["timings_s"])  # paid once, by the first query
+    assert not {"load_scene_s", "scene_cloud_s"} & set(second["timings_s"])
+    capsys.readouterr()
+
+    monkeypatch.setattr("sys.stdin", io.StringIO("hammer\nlollipop; stick\nhammer; head\n"))
+    typed = tmp_path / "typed"
+    assert main(GraspCliArgs(output=typed, scene_gt=tools_capture, queries=Path("-"))) == 2
+    err = capsys.readouterr().err
+    assert "has no part" in err and "relevant to 'lollipop'" in err and "1 of 3 queries gave grasps" in err
+    assert [p.name for p in typed.iterdir()] == ["03-hammer-head"]
+    assert main(GraspCliArgs(output=tmp_path / "both", scene_gt=tools_capture, queries=listing, query="hammer; handle")) == 2
+    assert "exactly one of" in capsys.readouterr().err
+
+
+@pytest.mark.slow
 def test_cli_task_asks_the_llm_for_object_and_part(tools_capture: Path, tmp_path: Path):
     from test_llm_planner import FakeLLM
 
