@@ -89,11 +89,9 @@ def _load_scene(args: GraspCliArgs):
 
 
 def resolve_query(args: GraspCliArgs, scene_objects: List[str], console: Console) -> Tuple[str, str, Optional[dict]]:
-    """(object, part, llm provenance) from --query or --task."""
+    """(object, part, llm provenance) from --query or --task (``main`` checks that exactly one is given)."""
     from lerftogo_method.query_text import parse_object_part
 
-    if sum(x is not None for x in (args.query, args.task, args.queries)) != 1:
-        raise ValueError("give exactly one of --query 'object; part', --queries FILE or --task 'what to do'")
     if args.query is not None:
         obj, part = parse_object_part(args.query)
         return obj, part, None
@@ -237,8 +235,11 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
     if first is not None:
         return one(first[0], first[1], out, None, {"load_scene_s": t_load})
     t1 = time.perf_counter()
-    with console.status("scene cloud"):
-        cloud = cached_scene_cloud(scene, config.cloud)[0]
+    try:
+        with console.status("scene cloud"):
+            cloud = cached_scene_cloud(scene, config.cloud)[0]
+    except ValueError as e:
+        return fail(str(e), EXIT_BAD_INPUT)
     timings = {"load_scene_s": t_load, "scene_cloud_s": time.perf_counter() - t1}  # once, for the first query
     codes = []
     for text in _query_lines(args.queries):
