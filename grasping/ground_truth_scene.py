@@ -40,6 +40,7 @@ from scipy.spatial import cKDTree
 
 from grasping.ranking import points_in_grasp_volumes
 from grasping.scene import PointRelevancy, SceneView, VirtualCamera, relevancy_scale_search
+from grasping.scene_cloud import CACHE_FILE as CLOUD_CACHE_FILE
 from lerftogo_method.features.oracle import (ROLE_BACKGROUND, ROLE_OBJECT, ROLE_TABLE, OracleClipConfig,
                                              OracleClipExtractor, OracleDinoConfig, OracleDinoExtractor,
                                              SceneLabels, scene_labels)
@@ -145,9 +146,11 @@ class GroundTruthScene:
         self._raycast = o3d.t.geometry.RaycastingScene()
         self._geometry_label: Dict[int, int] = {}
         samples, sample_labels = [], []
+        meshes: List[Path] = []
         for p in self.manifest["parts"]:
             if "mesh" not in p:
                 continue
+            meshes.append(gt / p["mesh"])
             mesh = o3d.io.read_triangle_mesh(str(gt / p["mesh"]))
             if len(mesh.triangles) == 0:
                 raise ValueError(f"ground-truth mesh {gt / p['mesh']} is empty")
@@ -175,9 +178,17 @@ class GroundTruthScene:
             pts = self.surface_points[np.isin(self.surface_labels, ks)]
             ext = np.sort(pts.max(axis=0) - pts.min(axis=0))[::-1]
             self.label_sizes[ks] = math.sqrt(max(ext[0] * ext[1], 1e-8))
+        self.cloud_cache_path: Path = gt / CLOUD_CACHE_FILE
+        """The scene cloud is kept beside the ground truth, rebuilt when the capture (cameras, meshes) changes."""
+        self.cloud_source_path: Tuple[Path, ...] = (self.capture_dir / "transforms.json", manifest_path, *meshes)
         self._clip = OracleClipExtractor(config.clip)
         self._dino_dirs = OracleDinoExtractor(config.dino).label_directions(self.labels).astype(np.float32)
         self._calls = itertools.count()
+
+    @property
+    def render_settings(self) -> Dict[str, object]:
+        """What a render here depends on beside the capture's files (the cached scene cloud's stamp)."""
+        return {"light_direction": list(self.config.light_direction)}
 
     # -- geometry -----------------------------------------------------------------------------
     def training_cameras(self) -> List[VirtualCamera]:

@@ -31,6 +31,7 @@ from robot.hardware.camera import CameraIntrinsics
 from robot.hardware.transforms import opencv_to_opengl, opengl_to_opencv
 from grasping.scene_cloud import CACHE_FILE as CLOUD_CACHE_FILE
 from grasping.scene_cloud import write_npz_atomic
+from robot.files import file_digest
 
 __all__ = ["NerfScene", "NerfSceneConfig"]
 
@@ -178,8 +179,7 @@ class NerfScene:
 
         if self.cloud_source_path is None or not self.cloud_source_path.exists():
             return self.render(camera, with_dino=with_dino)
-        st = self.cloud_source_path.stat()
-        key = json.dumps({"checkpoint": str(self.cloud_source_path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+        key = json.dumps({"checkpoint_sha256": file_digest(self.cloud_source_path),
                           "c2w": np.asarray(camera.c2w).round(9).tolist(), "size_px": [camera.width, camera.height],
                           "intrinsics": [camera.fx, camera.fy, camera.cx, camera.cy], "dino": with_dino,
                           "accumulation_threshold": self.config.accumulation_threshold,

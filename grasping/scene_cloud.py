@@ -48,7 +48,7 @@ import io
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, List, Optional, Tuple
+from typing import Callable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from jaxtyping import Bool, Float
@@ -57,7 +57,7 @@ from rich.console import Console
 from grasping.point_cloud import PointCloudConfig, crop_box, radius_outlier_removal, statistical_outlier_removal, voxel_downsample
 from grasping.scene import MAX_DEPTH_SPREAD, GraspScene, SceneView, VirtualCamera
 from grasping.view_normals import view_normals
-from robot.files import write_atomic
+from robot.files import file_digest, write_atomic
 
 __all__ = ["SceneCloud", "SceneCloudConfig", "cached_scene_cloud", "cloud_from_views", "consistent_points",
            "render_cloud_views", "scene_point_cloud"]
@@ -262,12 +262,19 @@ def _jsonable(obj):
     return obj
 
 
-def cloud_stamp(source: Path, config: SceneCloudConfig, render: Optional[dict] = None) -> str:
-    """What a cached cloud was made from: the source file's identity, the settings and the scene's own render
-    settings (``render``: a NeRF's samples per ray, its opacity threshold)."""
-    st = Path(source).stat()
-    stamp = {"format": CACHE_FORMAT, "source": str(Path(source).resolve()), "size": st.st_size,
-             "mtime_ns": st.st_mtime_ns, "config": _jsonable(config)}
+CloudSource = Union[Path, Sequence[Path]]
+"""What a scene's cloud is made from: one file (a checkpoint) or several (a capture's cameras, manifest and meshes)."""
+
+
+def _sources(source: CloudSource) -> List[Path]:
+    return [Path(source)] if isinstance(source, (str, Path)) else [Path(s) for s in source]
+
+
+def cloud_stamp(source: CloudSource, config: SceneCloudConfig, render: Optional[dict] = None) -> str:
+    """What a cached cloud was made from: the source file's content (not its path: a moved or copied run keeps its
+    cloud), the settings and the scene's own render settings (``render``: a NeRF's samples per ray, its opacity
+    threshold)."""
+    stamp = {"format": CACHE_FORMAT, "source_sha256": [file_digest(p) for p in _sources(source)], "config": _jsonable(config)}
     if render is not None:
         stamp["render"] = _jsonable(render)
     return json.dumps(stamp, sort_keys=True)
@@ -296,20 +303,21 @@ def _write(cache: Path, cloud: SceneCloud, stamp: str) -> None:
 
 
 def cached_scene_cloud(scene: GraspScene, config: Optional[SceneCloudConfig] = None, cache: Optional[Path] = None,
-                       source: Optional[Path] = None, progress: Optional[Callable[[int, int], None]] = None,
+                       source: Optional[CloudSource] = None, progress: Optional[Callable[[int, int], None]] = None,
                        console: Optional[Console] = None) -> Tuple[SceneCloud, bool]:
     """The scene cloud and whether it was loaded: read from ``cache`` when it was built from ``source`` (its
-    path, size and time) with the same settings, else built and written there (atomically).
+    content) with the same settings, else built and written there (atomically).
 
     ``cache``/``source`` default to the scene's own (``scene.cloud_cache_path`` / ``scene.cloud_source_path``:
-    a trained model's run folder and checkpoint); a scene without them is built every time. An unwritable
+    a trained model's run folder and checkpoint, a capture's ground truth and the files it is made from); a scene
+    without them is built every time. An unwritable
     cache folder only costs the rebuild next time (a warning on ``console``).
     """
     cfg = config or SceneCloudConfig()
     cache = cache if cache is not None else getattr(scene, "cloud_cache_path", None)
     source = source if source is not None else getattr(scene, "cloud_source_path", None)
     stamp = cloud_stamp(source, cfg, getattr(scene, "render_settings", None)) \
-        if cache is not None and source is not None and Path(source).exists() else None
+        if cache is not None and source is not None and all(p.is_file() for p in _sources(source)) else None
     if stamp is not None and Path(cache).is_file():
         cloud = _read(Path(cache), stamp)
         if cloud is not None:

@@ -110,10 +110,10 @@ def feature_extractors(field_scene: Any, field: str) -> Dict[str, str]:
             "depth": str(getattr(mono, "extractor", "?"))}
 
 
-def load_or_build_scene_cloud(plan: RunPlan, field_scene: Any, model_config: Optional[Path], cache: Optional[Path]):
-    """The scene cloud of ``field_scene`` and whether it was reused: a trained model's is the one cached beside its
-    checkpoint (shared with ``lerftogo-grasp`` and the grasp viewer); the ground truth's is cached at ``cache``,
-    made from the capture's ``transforms.json`` (a re-run should not pay for it again)."""
+def load_or_build_scene_cloud(plan: RunPlan, field_scene: Any):
+    """The scene cloud of ``field_scene`` and whether it was reused: the one the scene keeps itself (a trained
+    model's beside its checkpoint, the ground truth's beside the capture's ground truth), shared with
+    ``lerftogo-grasp`` and the grasp viewer, so a re-run does not pay for it again."""
     from grasping.scene_cloud import SceneCloudConfig, cached_scene_cloud
 
     c = plan.config
@@ -122,7 +122,4 @@ def load_or_build_scene_cloud(plan: RunPlan, field_scene: Any, model_config: Opt
         cloud_config.max_views = c.cloud_max_views
     if c.cloud_resolution_scale is not None:
         cloud_config.resolution_scale = c.cloud_resolution_scale
-    if model_config is None:
-        return cached_scene_cloud(field_scene, cloud_config, cache=cache,
-                                  source=Path(field_scene.capture_dir) / "transforms.json")
     return cached_scene_cloud(field_scene, cloud_config)

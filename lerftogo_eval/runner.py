@@ -62,8 +62,7 @@ def _short(reason: str) -> str:
 class SceneRunner:
     """One scene's grasping, planning, execution, judging and funnel, with everything built once per scene."""
 
-    def __init__(self, plan: RunPlan, scene: str, capture_dir: Path, model_config: Optional[Path],
-                 cloud_cache: Optional[Path] = None) -> None:
+    def __init__(self, plan: RunPlan, scene: str, capture_dir: Path, model_config: Optional[Path]) -> None:
         from grasping.ground_truth_scene import GroundTruthSceneConfig
         from robot.kinematics import RobotSetup
         from robot.motion_planning import MotionPlannerConfig
@@ -89,7 +88,7 @@ class SceneRunner:
 
         self.cloud_error: Optional[str] = None
         try:
-            self.cloud, self.reused_cloud = load_or_build_scene_cloud(plan, self.field_scene, model_config, cloud_cache)
+            self.cloud, self.reused_cloud = load_or_build_scene_cloud(plan, self.field_scene)
         except EmptySceneCloudError as err:  # every query of the scene fails, the suite goes on
             self.cloud, self.reused_cloud, self.cloud_error = None, False, f"{type(err).__name__}: {err}"
         self.timings["scene_cloud_s"] = time.perf_counter() - t
@@ -346,7 +345,7 @@ def run_scene(plan: RunPlan, scene: str, progress: Optional[Progress] = None, co
         model_config, reused_model = train_scene(plan, scene, scene_dir, capture_dir, say)
         timings["training_s"] = time.perf_counter() - t
     say("scene setup")
-    runner = SceneRunner(plan, scene, capture_dir, model_config, cloud_cache=scene_dir / "scene_cloud.npz")
+    runner = SceneRunner(plan, scene, capture_dir, model_config)
     timings.update(runner.timings)
     records = []
     t = time.perf_counter()

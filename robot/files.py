@@ -7,13 +7,32 @@ renamed over the target only when complete, so a crash, Ctrl-C or a full disk le
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import os
 import tempfile
 from pathlib import Path
 from typing import Any, Callable, Union
 
-__all__ = ["check_writable", "os_error_sentence", "write_atomic", "write_json_atomic"]
+__all__ = ["check_writable", "file_digest", "os_error_sentence", "write_atomic", "write_json_atomic"]
+
+
+@functools.lru_cache(maxsize=16)
+def _sha256(path: str, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_digest(path: Union[str, Path]) -> str:
+    """SHA-256 of a file's content, for caches keyed on what they were made from rather than where it lay (a run
+    folder moved or copied keeps its caches). Read once per path, size and time in a process (47 MB: ~0.1 s)."""
+    resolved = Path(path).resolve()
+    st = resolved.stat()
+    return _sha256(str(resolved), st.st_size, st.st_mtime_ns)
 
 
 def os_error_sentence(err: OSError) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import List, Optional, Tuple
@@ -186,6 +187,15 @@ def test_cloud_is_cached_beside_its_source_and_rebuilt_when_stale(tmp_path: Path
     scene.render_settings = {"samples_per_ray": [96, 48, 32]}
     _, loaded = cached_scene_cloud(scene)
     assert not loaded
+    # The run folder copied elsewhere (new paths, new file times): its cloud is still read, not rebuilt.
+    moved = tmp_path / "copied-run"
+    moved.mkdir()
+    shutil.copy(source, moved / source.name)
+    shutil.copy(scene.cloud_cache_path, moved / scene.cloud_cache_path.name)
+    copy = BoxOnTable(cloud_cache_path=moved / "scene_cloud.npz", cloud_source_path=moved / source.name)
+    copy.render_settings = scene.render_settings
+    _, loaded = cached_scene_cloud(copy)
+    assert loaded and copy.renders == 0
     # A damaged cache file is rebuilt, not trusted.
     scene.cloud_cache_path.write_bytes(b"not a cloud")
     _, loaded = cached_scene_cloud(scene)
@@ -256,3 +266,26 @@ def test_a_model_with_its_density_at_the_cameras_is_named_in_the_error():
             min_confirming_views=0, use_scene_workspace=False,
             cleanup=replace(SceneCloudConfig().cleanup, workspace_lower=(5.0, 5.0, 5.0), workspace_upper=(6.0, 6.0, 6.0))))
     assert "collapsed" not in str(err.value)
+
+
+@pytest.mark.slow
+def test_ground_truth_cloud_is_kept_beside_the_capture(mugs_capture: Path, tmp_path: Path):
+    """``--scene-gt``: the capture's cloud is built once into ``ground_truth/scene_cloud.npz`` and read by the next
+    query (a new process sets the scene up afresh); other cameras in ``transforms.json`` rebuild it."""
+    import json
+
+    from grasping.ground_truth_scene import GroundTruthSceneConfig
+
+    capture = tmp_path / "mugs"
+    shutil.copytree(mugs_capture, capture)
+    first, loaded = cached_scene_cloud(GroundTruthSceneConfig().setup(capture))
+    assert not loaded and (capture / "ground_truth" / "scene_cloud.npz").is_file()
+    again, loaded = cached_scene_cloud(GroundTruthSceneConfig().setup(capture))
+    assert loaded
+    np.testing.assert_array_equal(first.points, again.points)
+    transforms = capture / "transforms.json"
+    t = json.loads(transforms.read_text())
+    t["frames"] = t["frames"][: len(t["frames"]) // 2]
+    transforms.write_text(json.dumps(t))
+    fewer, loaded = cached_scene_cloud(GroundTruthSceneConfig().setup(capture))
+    assert not loaded and len(fewer.points) != len(first.points)
