@@ -240,7 +240,7 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
             cloud = cached_scene_cloud(scene, config.cloud)[0]
     except ValueError as e:
         return fail(str(e), EXIT_BAD_INPUT)
-    timings = {"load_scene_s": t_load, "scene_cloud_s": time.perf_counter() - t1}  # once, for the first query
+    timings = {"load_scene_s": t_load, "scene_cloud_s": time.perf_counter() - t1}  # once, for the first result
     codes = []
     for text in _query_lines(args.queries):
         try:
@@ -251,7 +251,8 @@ def main(args: GraspCliArgs, console: Optional[Console] = None) -> int:
         t = time.perf_counter()
         codes.append(one(obj, part, query_folder(out, len(codes) + 1, obj, part), cloud, timings))
         console.print(f"query {len(codes)} took {time.perf_counter() - t:.1f} s", highlight=False)
-        timings = {}
+        if codes[-1] == 0:
+            timings = {}  # written into the first grasps.json there is: later ones did not pay for the load
     if not codes:
         return fail(f"--queries {args.queries} holds no query", EXIT_BAD_INPUT)
     done = sum(c == 0 for c in codes)

@@ -309,23 +309,25 @@ def test_cli_queries_share_one_loaded_scene(tools_capture: Path, tmp_path: Path,
     from grasping.grasp_cli import GraspCliArgs, main, query_folder
 
     listing = tmp_path / "queries.txt"
-    listing.write_text("# tools\nhammer; handle\n\nscrewdriver ;  handle  # the yellow one\n")
+    listing.write_text("# tools\nlollipop; stick\nhammer; handle\n\nscrewdriver ;  handle  # the yellow one\n")
     out = tmp_path / "batch"
-    assert main(GraspCliArgs(output=out, scene_gt=tools_capture, queries=listing)) == 0
-    folders = [query_folder(out, 1, "hammer", "handle"), query_folder(out, 2, "screwdriver", "handle")]
-    assert sorted(p.name for p in out.iterdir()) == ["01-hammer-handle", "02-screwdriver-handle"]
+    assert main(GraspCliArgs(output=out, scene_gt=tools_capture, queries=listing)) == 1  # the lollipop is absent
+    err = capsys.readouterr().err
+    assert "relevant to 'lollipop'" in err and "2 of 3 queries gave grasps" in err
+    folders = [query_folder(out, 2, "hammer", "handle"), query_folder(out, 3, "screwdriver", "handle")]
+    assert sorted(p.name for p in out.iterdir()) == ["02-hammer-handle", "03-screwdriver-handle"]
     first, second = (load_grasps(f)[1] for f in folders)
     assert first["query"] == "hammer; handle" and second["query"] == "screwdriver; handle"
     assert len(load_grasps(folders[1])[0]) > 0
-    assert {"load_scene_s", "scene_cloud_s"} <= set(first["timings_s"])  # paid once, by the first query
+    # Paid once: written with the first result there is (the failed query before it wrote nothing).
+    assert {"load_scene_s", "scene_cloud_s"} <= set(first["timings_s"])
     assert not {"load_scene_s", "scene_cloud_s"} & set(second["timings_s"])
-    capsys.readouterr()
 
-    monkeypatch.setattr("sys.stdin", io.StringIO("hammer\nlollipop; stick\n"))
+    monkeypatch.setattr("sys.stdin", io.StringIO("hammer\n"))
     typed = tmp_path / "typed"
     assert main(GraspCliArgs(output=typed, scene_gt=tools_capture, queries=Path("-"))) == 2
     err = capsys.readouterr().err
-    assert "has no part" in err and "relevant to 'lollipop'" in err and "0 of 2 queries gave grasps" in err
+    assert "has no part" in err and "0 of 1 queries gave grasps" in err
     assert not typed.exists()  # nothing written for queries without grasps
     assert main(GraspCliArgs(output=tmp_path / "both", scene_gt=tools_capture, queries=listing, query="hammer; handle")) == 2
     assert "exactly one of" in capsys.readouterr().err
@@ -355,11 +357,15 @@ def test_cli_task_asks_the_llm_for_object_and_part(tools_capture: Path, tmp_path
 
 
 @pytest.mark.slow
-def test_grasps_from_a_trained_model(trained_mugs):
-    """The CPU preset with oracle features (the session's 600-step Mugs model): "blue mug; handle"."""
+def test_grasps_from_a_trained_model(trained_mugs, tmp_path: Path):
+    """The CPU preset with oracle features (the session's 600-step Mugs model): "blue mug; handle". The run folder
+    copied elsewhere keeps its scene cloud and cached renders (they are keyed on the checkpoint's content)."""
+    import shutil
+
     from grasping.ground_truth_scene import GroundTruthSceneConfig
     from grasping.grasp_query import GraspQueryConfig, run_grasp_query
     from grasping.nerf_scene import NerfSceneConfig
+    from grasping.scene_cloud import cached_scene_cloud
 
     config_path, capture = trained_mugs
     scene = NerfSceneConfig().setup(config_path)
@@ -368,7 +374,22 @@ def test_grasps_from_a_trained_model(trained_mugs):
     config.cloud.max_views = 8
     config.extraction.top_down_pixel_size = 0.006
     config.extraction.orbit_size = (96, 72)
+    cached = []
+    render_cached = scene.render_cached
+    scene.render_cached = lambda camera, with_dino=True: cached.append((camera, with_dino)) or render_cached(camera, with_dino)
     result = run_grasp_query(scene, "blue mug", "handle", config)
+
+    assert cached, "the query-independent top-down view goes through the render cache"
+    copied = tmp_path / "copied-run"
+    shutil.copytree(config_path.parent, copied)  # new paths, new file times
+    copy = NerfSceneConfig().setup(copied / "config.yml")
+    assert cached_scene_cloud(copy, config.cloud)[1], "the copied run rebuilt its scene cloud"
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("the copied run re-rendered a cached view")
+
+    copy.render = no_render
+    np.testing.assert_array_equal(copy.render_cached(*cached[0]).depth, render_cached(*cached[0]).depth)
     gt = GroundTruthSceneConfig().setup(capture)
     labels = gt.label_of_points(result.extracted.points)
     on_blue = np.mean([gt.labels.object_ids[k] == "blue_mug" for k in labels])
