@@ -21,7 +21,8 @@ def mugs_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def trained_mugs(tmp_path_factory: pytest.TempPathFactory):
     """``lerftogo-cpu`` (oracle features) trained 600 steps of 1024 rays on a 25-frame 160x90 Mugs capture,
     language from step 100; 4-8 min on 2 cores, once per session (the language, viewer and grasping
-    end-to-end tests share it). At 250 steps of 512 rays the relevancy queries were not reliable.
+    end-to-end tests and the preset's train-and-reload test share it). At 250 steps of 512 rays the relevancy
+    queries were not reliable.
     Returns (config.yml path, capture directory)."""
     import torch
 

@@ -22,50 +22,33 @@ print("RESULT" + json.dumps({"step": step, "psnr": m.psnr, "depth": m.depth_medi
 """
 
 
-def test_cpu_preset_trains_and_reloads(tmp_path: Path):
+def test_cpu_preset_trains_and_reloads(trained_mugs):
+    """The session's ``lerftogo-cpu`` model (the ``trained_mugs`` fixture: 600 steps of 1024 rays, language from step
+    100, which never moves geometry) renders its training views far better than the same config untrained, and a
+    fresh process loads it with nerfstudio's own ``eval_setup`` and renders the same."""
+    import torch
+
     from lerftogo_eval.geometry_metrics import evaluate_views
-    from lerftogo_method.lerftogo_config import lerftogo_cpu_config  # before nerfstudio.utils.writer (import cycle)
-    from nerfstudio.utils import writer
-    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+    from lerftogo_method.model_loading import load_trained_model, read_trainer_config
 
-    capture = tmp_path / "mugs"
-    run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=160, height=90, num_frames=40, seed=0, progress=False))
-
-    config = lerftogo_cpu_config()
-    config.data = capture
-    config.pipeline.datamanager.data = capture
-    config.output_dir = tmp_path / "outputs"
-    config.vis = "tensorboard"
-    # A geometry test: the language field (detached from geometry) is tested in test_language_training.py.
-    config.pipeline.datamanager.clip_extractor = None
-    config.pipeline.datamanager.dino_extractor = None
-    config.max_num_iterations = 300
-    config.steps_per_save = 300
-    config.steps_per_eval_batch = 10_000
-    config.steps_per_eval_image = 10_000
-    config.set_timestamp()
-    config.save_config()
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
-    try:
-        before = evaluate_views(trainer.pipeline, capture, "train", max_views=4)
-        trainer.train()
-        after = evaluate_views(trainer.pipeline, capture, "train", max_views=4)
-    finally:
-        writer.EVENT_WRITERS.clear()
-        writer.EVENT_STORAGE.clear()
+    config_path, capture = trained_mugs
+    torch.manual_seed(0)
+    untrained = read_trainer_config(config_path).pipeline.setup(device="cpu", test_mode="inference")  # no checkpoint
+    before = evaluate_views(untrained, capture, "train", max_views=4)
+    del untrained
+    _, pipeline, _, step = load_trained_model(config_path)
+    after = evaluate_views(pipeline, capture, "train", max_views=4)
     # Measured here: PSNR ~13 -> ~21 dB, tabletop depth error from metres to ~2 cm.
     assert after.psnr > before.psnr + 5.0, (before, after)
     assert after.psnr > 18.0, after
     assert after.depth_median_abs_error_m < 0.5 * before.depth_median_abs_error_m, (before, after)
     assert after.depth_median_abs_error_m < 0.05, after
 
-    config_yml = config.get_base_dir() / "config.yml"
-    proc = subprocess.run([sys.executable, "-c", LOAD_AND_EVALUATE, str(config_yml), str(capture)],
+    proc = subprocess.run([sys.executable, "-c", LOAD_AND_EVALUATE, str(config_path), str(capture)],
                           capture_output=True, text=True, timeout=300, env={"PYTHONWARNINGS": "ignore", **__import__("os").environ})
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.split("RESULT")[-1])
-    assert result["step"] == 299
+    assert result["step"] == step == 599
     assert result["psnr"] == pytest.approx(after.psnr, abs=0.05)
     assert result["depth"] == pytest.approx(after.depth_median_abs_error_m, rel=0.05)
 
