@@ -563,16 +563,19 @@ class LerfTogoModel(NerfactoModel):
             return out
         embeds = self._encode(list(request.phrases))
         m = self.config.scale_search_samples_per_ray
+        search_feats = search_weights = None
         if m and m < weights.shape[-2]:
             top = torch.topk(weights[..., 0], m, dim=-1).indices[..., None]
             search_feats = torch.gather(feats, -2, top.expand(*top.shape[:-1], feats.shape[-1]))
             search_weights = torch.gather(weights, -2, top)
 
-            def search_fn(embed: Tensor):
-                return self._relevancy_fn(search_feats, search_weights, embed)
-        else:
-            def search_fn(embed: Tensor):
+        def search_fn(embed: Tensor, index: Optional[Tensor] = None):
+            if search_feats is None or search_weights is None:
                 return None
+            if index is None:
+                return self._relevancy_fn(search_feats, search_weights, embed)
+            return self._relevancy_fn(search_feats[index], search_weights[index], embed)
+
         object_region: Optional[Tensor] = None
         for i, phrase in enumerate(request.phrases):
             rel_fn = self._relevancy_fn(feats, weights, embeds[i])
@@ -580,13 +583,20 @@ class LerfTogoModel(NerfactoModel):
             if conditioned and not bool(object_region.any()):  # the object is not in this view: no part on it
                 out[f"relevancy_{i}"] = torch.zeros(h, w, 1, device=self.device)
                 continue
-            mask = object_region if conditioned else None
-            result = subsampled_scale_search(rel_fn, len(rays), scales, mask=mask, max_search_points=self.config.scale_search_rays,
-                                             search_relevancy_at_scale=search_fn(embeds[i]))
-            self.chosen_scales[phrase] = result.scale
-            rel = result.relevancy
             if conditioned:
-                rel = torch.where(object_region, rel, torch.zeros_like(rel))
+                # The part is shown on the object's pixels only, so its heads run on those rays alone: the same
+                # search (the same thinning of the same rays) and the same values there, for a fraction of the cost.
+                inside = torch.nonzero(object_region).reshape(-1).to(feats.device)
+                result = subsampled_scale_search(self._relevancy_fn(feats[inside], weights[inside], embeds[i]), len(inside),
+                                                 scales, max_search_points=self.config.scale_search_rays,
+                                                 search_relevancy_at_scale=search_fn(embeds[i], inside))
+                rel = torch.zeros(len(rays), dtype=result.relevancy.dtype, device=result.relevancy.device)
+                rel[inside.to(rel.device)] = result.relevancy
+            else:
+                result = subsampled_scale_search(rel_fn, len(rays), scales, max_search_points=self.config.scale_search_rays,
+                                                 search_relevancy_at_scale=search_fn(embeds[i]))
+                rel = result.relevancy
+            self.chosen_scales[phrase] = result.scale
             out[f"relevancy_{i}"] = image(rel[:, None])
             if request.per_scale:
                 out[f"relevancy_scales_{i}"] = image(torch.stack([rel_fn(float(s), None) for s in scales], dim=-1))
