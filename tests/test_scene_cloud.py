@@ -277,7 +277,7 @@ def test_ground_truth_cloud_is_kept_beside_the_capture(mugs_capture: Path, tmp_p
     from grasping.ground_truth_scene import GroundTruthSceneConfig
 
     capture = tmp_path / "mugs"
-    shutil.copytree(mugs_capture, capture)
+    shutil.copytree(mugs_capture, capture, ignore=shutil.ignore_patterns("scene_cloud.npz"))  # other tests' queries write one
     first, loaded = cached_scene_cloud(GroundTruthSceneConfig().setup(capture))
     assert not loaded and (capture / "ground_truth" / "scene_cloud.npz").is_file()
     again, loaded = cached_scene_cloud(GroundTruthSceneConfig().setup(capture))
