@@ -17,12 +17,13 @@ command -v "$PYTHON" >/dev/null || PYTHON=python3
 if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv
 fi
-# uv installs the same pinned set as pip (checked package for package) in about a minute instead of eight: it
-# downloads and unpacks torch's ~4 GB of CUDA wheels in parallel and skips bytecode compilation (Python compiles each
-# module on first import). --native-tls: the system's certificates, as pip uses them. pip is the fallback.
+# uv installs the same pinned set as pip (checked package for package) in about two minutes instead of eight and a
+# half: it downloads and unpacks torch's ~4 GB of CUDA wheels in parallel. --compile-bytecode, as pip does: where
+# PYTHONDONTWRITEBYTECODE is set nothing is ever cached, and every process would compile torch and nerfstudio afresh.
+# --native-tls: the system's certificates, as pip uses them. pip is the fallback.
 install() {
     if [ -x .venv/bin/uv ] || .venv/bin/python -m pip install --quiet --disable-pip-version-check 'uv==0.13.15' 2>/dev/null; then
-        .venv/bin/uv pip install --quiet --native-tls --python .venv/bin/python "$@"
+        .venv/bin/uv pip install --quiet --native-tls --compile-bytecode --python .venv/bin/python "$@"
     else
         .venv/bin/python -m pip install --quiet --disable-pip-version-check "$@"
     fi
