@@ -52,7 +52,8 @@ def radius_outlier_removal(points: Points, radius: float = 0.01, min_neighbors: 
 
     Asked as "is the ``min_neighbors``-th nearest other point within ``radius``" (one k-NN query) rather than by
     counting every point within ``radius``: the same answer, but a dense cloud (a NeRF's or a 62-view capture's,
-    thousands of points per centimetre ball) no longer costs a count of all of them (7.3 s -> 0.5 s on 0.7 M points).
+    thousands of points per centimetre ball) no longer costs a count of all of them (7.3 s -> 1.1 s on the 62-view
+    Tools ground-truth cloud).
     """
     if len(points) == 0:
         return np.ones(0, dtype=bool)

@@ -570,7 +570,7 @@ class LerfTogoModel(NerfactoModel):
             search_weights = torch.gather(weights, -2, top)
 
         def search_fn(embed: Tensor, index: Optional[Tensor] = None):
-            if search_feats is None or search_weights is None:
+            if search_feats is None:
                 return None
             if index is None:
                 return self._relevancy_fn(search_feats, search_weights, embed)
