@@ -50,7 +50,11 @@ def scene_key(plan: RunPlan, scene: str) -> Dict[str, Any]:
            "feasibility_points": c.feasibility_points, "planner": c.planner,
            "judging": dataclasses.asdict(c.judging)}
     if c.field == "nerf":
-        key.update(profile=c.profile, max_steps=c.max_steps)
+        from lerftogo_method.training import TrainingRequest, training_identity
+
+        key.update(profile=c.profile, max_steps=c.max_steps,
+                   training_config_sha256=training_identity(TrainingRequest(data=Path("data"), output_dir=Path("outputs"),
+                                                                            profile=c.profile, max_steps=c.max_steps)))
     if plan.llm is not None:
         key["llm"] = [plan.llm.config.base_url, plan.llm.config.model, plan.llm.config.num_samples]
     return key
@@ -78,12 +82,17 @@ def capture_scene(plan: RunPlan, scene: str, scene_dir: Path, say: Callable[[str
 
 
 def train_scene(plan: RunPlan, scene: str, scene_dir: Path, capture_dir: Path, say: Callable[[str], None]) -> Tuple[Path, bool]:
-    """The trained model's ``config.yml``, reused when a finished one with the same settings exists."""
-    from lerftogo_method.training import TrainingRequest, find_checkpoint, train
+    """The trained model's ``config.yml``, reused when a finished one with the same settings exists: the same
+    profile, steps and capture, and the same trainer configuration (:func:`training_identity`), so a profile
+    edited in the code since then trains anew instead of reusing a model of the old one."""
+    from lerftogo_method.training import TrainingRequest, find_checkpoint, train, training_identity
 
     c = plan.config
     train_dir = scene_dir / "train"
-    settings = {"profile": c.profile, "max_steps": c.max_steps, "capture": dataclasses.asdict(c.capture)}
+    request = TrainingRequest(data=capture_dir, output_dir=train_dir, profile=c.profile, max_steps=c.max_steps,
+                              experiment_name=scene, timestamp="run")
+    settings = {"profile": c.profile, "max_steps": c.max_steps, "capture": dataclasses.asdict(c.capture),
+                "training_config_sha256": training_identity(request)}
     stamp = scene_dir / "train.json"
     if stamp.is_file() and json.loads(stamp.read_text()).get("settings") == jsonable(settings):
         config_path = Path(json.loads(stamp.read_text())["config"])
@@ -92,8 +101,7 @@ def train_scene(plan: RunPlan, scene: str, scene_dir: Path, capture_dir: Path, s
     say("training")
     if train_dir.exists():
         shutil.rmtree(train_dir)  # a crashed or outdated run: start clean
-    config_path = train(TrainingRequest(data=capture_dir, output_dir=train_dir, profile=c.profile, max_steps=c.max_steps,
-                                        experiment_name=scene, timestamp="run"))
+    config_path = train(request)
     if find_checkpoint(config_path) is None:
         raise RuntimeError(f"training {scene} finished without a checkpoint beside {config_path}")
     write_json(stamp, {"settings": settings, "config": str(config_path)})

@@ -14,6 +14,7 @@ Profiles:
 
 from __future__ import annotations
 
+import hashlib
 import random
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,8 +56,9 @@ class TrainingRequest:
     """Seed of Python's, numpy's and torch's generators (nerfstudio's ``--machine.seed``, 42, otherwise)."""
 
 
-def trainer_config(request: TrainingRequest) -> TrainerConfig:
-    """The nerfstudio ``TrainerConfig`` for a request (not yet run)."""
+def trainer_config(request: TrainingRequest, check_data: bool = True) -> TrainerConfig:
+    """The nerfstudio ``TrainerConfig`` for a request (not yet run); ``check_data=False`` builds it for a dataset
+    that does not exist yet."""
     if request.profile == "cpu-fast":
         config = lerftogo_cpu_config()
     elif request.profile == "paper":
@@ -64,7 +66,7 @@ def trainer_config(request: TrainingRequest) -> TrainerConfig:
     else:
         raise ValueError(f"unknown training profile {request.profile!r}; choose 'cpu-fast' or 'paper'")
     data = Path(request.data)
-    if not (data / "transforms.json").is_file():
+    if check_data and not (data / "transforms.json").is_file():
         raise FileNotFoundError(f"{data} is not a nerfstudio dataset (no transforms.json)")
     config.data = data
     config.pipeline.datamanager.data = data
@@ -97,6 +99,20 @@ def trainer_config(request: TrainingRequest) -> TrainerConfig:
     else:
         config.set_timestamp()
     return config
+
+
+def training_identity(request: TrainingRequest) -> str:
+    """SHA-256 of the trainer configuration ``request`` builds, its paths and run name aside: what decides the
+    model a run trains, so a model kept from an earlier run is reused only if its profile has not changed since
+    (a profile's step count, grids or loss weights edited in the code train another model)."""
+    import yaml
+
+    config = trainer_config(request, check_data=False)
+    config.data = config.pipeline.datamanager.data = Path("data")
+    config.output_dir = Path("outputs")
+    config.experiment_name = "run"
+    config.timestamp = "run"
+    return hashlib.sha256(yaml.dump(config).encode()).hexdigest()
 
 
 def seed_everything(seed: int) -> None:

@@ -127,3 +127,24 @@ def test_python_training_is_seeded(tmp_path: Path):
     assert first.keys() == again.keys()
     assert all(torch.equal(first[k], again[k]) for k in first)
     assert not all(torch.equal(first[k], other[k]) for k in first)
+
+
+def test_training_identity_follows_the_configuration_not_the_paths(monkeypatch: pytest.MonkeyPatch):
+    """The benchmark reuses a kept model only for the same trainer configuration: paths and run names do not
+    change it; the step count or a profile edited in the code (here its CLIP loss weight) do."""
+    import lerftogo_method.training as training
+    from lerftogo_method.training import TrainingRequest, training_identity
+
+    base = training_identity(TrainingRequest(data=Path("a"), output_dir=Path("x"), experiment_name="mugs"))
+    assert base == training_identity(TrainingRequest(data=Path("b"), output_dir=Path("y"), experiment_name="tools",
+                                                     timestamp="run"))
+    assert base != training_identity(TrainingRequest(data=Path("a"), output_dir=Path("x"), max_steps=5))
+    make = training.lerftogo_cpu_config
+
+    def edited():
+        config = make()
+        config.pipeline.model.clip_loss_mult *= 2
+        return config
+
+    monkeypatch.setattr(training, "lerftogo_cpu_config", edited)
+    assert base != training_identity(TrainingRequest(data=Path("a"), output_dir=Path("x"), experiment_name="mugs"))
