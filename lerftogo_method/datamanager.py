@@ -60,11 +60,13 @@ class LerfTogoDataManagerConfig(VanillaDataManagerConfig):
     """DINO extractor (``dino``, ``oracle-dino``); used only with a CLIP extractor."""
     feature_options: FeatureExtractionOptions = field(default_factory=lambda: FeatureExtractionOptions(progress=False))
     """Options of both extractors and of the DINO PCA."""
-    crop_size_sampling: Literal["uniform", "log-uniform"] = "uniform"
+    crop_size_sampling: Literal["uniform", "log-uniform", "mixed"] = "uniform"
     """How each language ray's CLIP crop side is drawn between the pyramid's smallest and largest crops:
-    ``uniform`` in pixels (LERF), or ``log-uniform``, as many rays per doubling of the crop side. Scale is
-    multiplicative, and the small crops are where parts are told apart: with LERF's draw 17 % of the cpu-fast
-    profile's rays get a crop under twice the smallest (4.5-9 px of 4.5-31.5 px), with the log-uniform one 36 %."""
+    ``uniform`` in pixels (LERF), ``log-uniform``, as many rays per doubling of the crop side, or ``mixed``, every
+    other ray of a batch one way and the rest the other. Scale is multiplicative, and the small crops are where
+    parts are told apart: with LERF's draw 17 % of the cpu-fast profile's rays get a crop under twice the smallest
+    (4.5-9 px of 4.5-31.5 px), with the log-uniform one 36 %, mixed 26 %; the large crops, where whole objects
+    are told apart, lose less to ``mixed`` (the largest third of the range: 33 %, 17 %, 25 %)."""
     language_rays_per_batch: Optional[int] = None
     """Rays of each training batch that get CLIP/DINO targets (the batch's last ones, uniformly drawn pixels
     after the depth-ranking patches); None = every ray. Language never moves geometry, so this only trades
@@ -78,8 +80,8 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
                  test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0, **kwargs) -> None:
         self.features: Optional[DatasetFeatures] = None
         self._crop_generator: Optional[torch.Generator] = None
-        if config.crop_size_sampling not in ("uniform", "log-uniform"):
-            raise ValueError(f"crop_size_sampling must be 'uniform' or 'log-uniform', not {config.crop_size_sampling!r}")
+        if config.crop_size_sampling not in ("uniform", "log-uniform", "mixed"):
+            raise ValueError(f"crop_size_sampling must be 'uniform', 'log-uniform' or 'mixed', not {config.crop_size_sampling!r}")
         if config.language_rays_per_batch is not None and config.language_rays_per_batch < 1:
             raise ValueError(f"language_rays_per_batch must be at least 1 (or None for every ray), not {config.language_rays_per_batch}")
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank, **kwargs)
@@ -155,10 +157,13 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
         n = indices.shape[0]
         lo, hi = self.crop_range_px
         u = torch.rand(n, device=self.clip_packed.table.device, generator=self._crop_generator)
+        uniform, log_uniform = lo + (hi - lo) * u, lo * (hi / lo) ** u
         if self.config.crop_size_sampling == "log-uniform":
-            crop_px = lo * (hi / lo) ** u
+            crop_px = log_uniform
+        elif self.config.crop_size_sampling == "mixed":  # odd rays log-uniform: the same stream, no extra draw
+            crop_px = torch.where(torch.arange(n, device=u.device) % 2 == 1, log_uniform, uniform)
         else:
-            crop_px = lo + (hi - lo) * u
+            crop_px = uniform
         pixels = pixel_centers(ys.to(crop_px.device), xs.to(crop_px.device))
         out = {"clip": self.clip_geometry.interpolate(self.clip_packed, pixels, crop_px, image_indices=cams)}
         if self.dino_maps is not None:

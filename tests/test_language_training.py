@@ -4,6 +4,7 @@ and a short CPU training on a simulated capture whose relevancy maps must find t
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Optional
 
@@ -171,10 +172,11 @@ def test_language_ray_count_must_be_positive():
         LerfTogoDataManagerConfig(language_rays_per_batch=0).setup(device="cpu")
 
 
-@pytest.mark.parametrize("sampling", ["uniform", "log-uniform"])
+@pytest.mark.parametrize("sampling", ["uniform", "log-uniform", "mixed"])
 def test_crop_sizes_follow_the_sampling(mugs_capture: Path, sampling):
     """``uniform`` draws crop sides evenly in pixels (median at the range's middle); ``log-uniform`` evenly in
-    log size (median at the geometric mean), so small crops, where parts differ, get more rays."""
+    log size (median at the geometric mean), so small crops, where parts differ, get more rays; ``mixed`` half
+    and half (median where the two distributions' mean CDF is 1/2, between the two)."""
     torch.set_num_threads(1)
     _, dm = _datamanager(mugs_capture, crop_sampling=sampling)
     n = 20000
@@ -185,8 +187,18 @@ def test_crop_sizes_follow_the_sampling(mugs_capture: Path, sampling):
     crop = dm.language_targets(indices)["clip_crop_angle"][:, 0] * float(dm.train_dataset.cameras.fy[0])
     lo, hi = dm.crop_range_px
     assert float(crop.min()) >= lo - 1e-3 and float(crop.max()) <= hi + 1e-3
-    expected = (lo + hi) / 2 if sampling == "uniform" else (lo * hi) ** 0.5
+    def cdf(x: float) -> float:
+        linear, log = (x - lo) / (hi - lo), math.log(x / lo) / math.log(hi / lo)
+        return {"uniform": linear, "log-uniform": log, "mixed": (linear + log) / 2}[sampling]
+
+    a, b = lo, hi  # the distribution's median by bisection
+    for _ in range(60):
+        a, b = ((a + b) / 2, b) if cdf((a + b) / 2) < 0.5 else (a, (a + b) / 2)
+    expected = (a + b) / 2
     assert abs(float(crop.median()) - expected) < 0.03 * (hi - lo), (float(crop.median()), expected, lo, hi)
+    if sampling == "mixed":  # every other ray each way
+        assert abs(float(crop[0::2].median()) - (lo + hi) / 2) < 0.03 * (hi - lo)
+        assert abs(float(crop[1::2].median()) - (lo * hi) ** 0.5) < 0.03 * (hi - lo)
 
 
 def test_crop_size_sampling_must_be_known():
