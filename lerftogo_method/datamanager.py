@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Callable, Dict, List, Literal, Optional, Type, Union
+from typing import Callable, Dict, List, Literal, Optional, Type, Union, get_args
 
 import numpy as np
 import torch
@@ -47,6 +47,10 @@ class LerfTogoDataset(InputDataset):
         return {"mono_depth": depth[..., None]}
 
 
+CropSizeSampling = Literal["uniform", "log-uniform", "mixed"]
+"""How language rays draw their crop sizes (:attr:`LerfTogoDataManagerConfig.crop_size_sampling`)."""
+
+
 @dataclass
 class LerfTogoDataManagerConfig(VanillaDataManagerConfig):
     _target: Type = field(default_factory=lambda: LerfTogoDataManager)
@@ -60,7 +64,7 @@ class LerfTogoDataManagerConfig(VanillaDataManagerConfig):
     """DINO extractor (``dino``, ``oracle-dino``); used only with a CLIP extractor."""
     feature_options: FeatureExtractionOptions = field(default_factory=lambda: FeatureExtractionOptions(progress=False))
     """Options of both extractors and of the DINO PCA."""
-    crop_size_sampling: Literal["uniform", "log-uniform", "mixed"] = "uniform"
+    crop_size_sampling: CropSizeSampling = "uniform"
     """How each language ray's CLIP crop side is drawn between the pyramid's smallest and largest crops:
     ``uniform`` in pixels (LERF), ``log-uniform``, as many rays per doubling of the crop side, or ``mixed``, every
     other ray of a batch one way and the rest the other. Scale is multiplicative, and the small crops are where
@@ -80,8 +84,9 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
                  test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0, **kwargs) -> None:
         self.features: Optional[DatasetFeatures] = None
         self._crop_generator: Optional[torch.Generator] = None
-        if config.crop_size_sampling not in ("uniform", "log-uniform", "mixed"):
-            raise ValueError(f"crop_size_sampling must be 'uniform', 'log-uniform' or 'mixed', not {config.crop_size_sampling!r}")
+        if config.crop_size_sampling not in get_args(CropSizeSampling):
+            raise ValueError(f"crop_size_sampling must be one of {', '.join(get_args(CropSizeSampling))}, "
+                             f"not {config.crop_size_sampling!r}")
         if config.language_rays_per_batch is not None and config.language_rays_per_batch < 1:
             raise ValueError(f"language_rays_per_batch must be at least 1 (or None for every ray), not {config.language_rays_per_batch}")
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank, **kwargs)
