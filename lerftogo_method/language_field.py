@@ -102,6 +102,88 @@ class LanguageField(nn.Module):
         features = self._dino_features(features)
         return self.dino_net(features.view(-1, features.shape[-1])).view(*features.shape[:-1], -1)
 
+    def clip_hidden(self, features: Float[Tensor, "*bs F"], scale_m: float) -> Float[Tensor, "*bs H"]:
+        """The CLIP head up to its last layer, every row at the one physical scale ``scale_m`` (a query's case): the
+        scale enters the first layer as a bias, so no scale column is concatenated. :meth:`clip_readout` takes it on.
+        (A one-layer head has no hidden layer: its input is returned.)"""
+        features = self._clip_features(features)
+        num_grid = features.shape[-1]
+        layers = self.clip_net.layers
+        first = layers[0]
+        if first.in_features != num_grid + 1:
+            raise ValueError(f"the CLIP head takes {first.in_features - 1} grid features, got {num_grid}")
+        flat = features.reshape(-1, num_grid)
+        scale_input = float(scale_m) * SCALE_INPUT_PER_METRE
+        if len(layers) == 1:
+            return torch.cat([flat, flat.new_full((len(flat), 1), scale_input)], dim=-1).view(*features.shape[:-1], -1)
+        x = self.clip_net.activation(torch.nn.functional.linear(flat, first.weight[:, :num_grid],
+                                                                first.bias + first.weight[:, num_grid] * scale_input))
+        for layer in layers[1:-1]:
+            x = self.clip_net.activation(layer(x))
+        return x.view(*features.shape[:-1], -1)
+
+    def clip_readout(self, directions: Float[Tensor, "M D"]) -> "ClipReadout":
+        """The CLIP head's last layer and unit ``directions`` (a query's positives and negatives) in the few
+        dimensions the head's output spans (:class:`ClipReadout`; inference only: no gradient reaches the head)."""
+        net = self.clip_net
+        assert net.out_activation is None and not net.skip_connections and net.activation is not None, \
+            "the readout needs a plain MLP with a linear last layer"
+        last = net.layers[-1]
+        return ClipReadout.fold(last.weight, last.bias, directions)
+
+
+@dataclass
+class ClipReadout:
+    """The CLIP head's last layer and a query's directions, in the subspace the head's output lies in.
+
+    A relevancy needs only the cosines of a rendered embedding with the positive and the canonical negatives. The
+    head's output ``W h + b`` (``D`` = 384-512 wide, the head's costliest layer) lies in the span of ``W``'s ``H``
+    columns and ``b``: ``H + 1`` dimensions. In an orthonormal basis ``U`` of that span (QR of ``W``, then ``b``'s
+    remainder), ``U^T (W h + b)`` has the embedding's norm, and its dot product with ``U^T q`` is the embedding's
+    with any direction ``q``. So each sample's embedding, its normalisation and the weighted mean LERF renders are
+    computed ``H + 1`` wide instead of ``D``, and the dot products with the directions come out of the same layer
+    (they are linear in ``h`` too): one ``H x (H + 1 + M)`` product per sample. Equal up to float rounding (about
+    1e-7 on a cosine; the basis is computed in float64). A head whose output is no wider than ``H + 1`` keeps its
+    own basis."""
+
+    weight: Float[Tensor, "E+M H"]
+    """The embedding's ``E`` coordinates, then its dot products with the ``M`` unit directions."""
+    bias: Float[Tensor, "E+M"]
+    width: int
+    """``E``: ``H + 1`` when the head's output is wider than that, else the output's own width ``D``."""
+
+    @classmethod
+    def fold(cls, weight: Float[Tensor, "D H"], bias: Float[Tensor, "D"], directions: Float[Tensor, "M D"]) -> "ClipReadout":
+        """The readout of the layer ``weight h + bias`` for these directions (normalised here). The basis is computed
+        on the CPU in float64 (a QR of a 512 x 256 matrix: about a millisecond) and the result moved to the layer's
+        device and dtype."""
+        device, dtype = weight.device, weight.dtype
+        w, b = weight.detach().cpu().double(), bias.detach().cpu().double()
+        q = torch.nn.functional.normalize(directions.detach().cpu().double(), dim=-1)
+        d, h = w.shape
+        if h + 1 < d:
+            basis, r = torch.linalg.qr(w)  # (D, H) orthonormal, (H, H): W = basis @ r
+            along = basis.T @ b
+            rest = b - basis @ along
+            rest_norm = rest.norm()
+            extra = rest / rest_norm if float(rest_norm) > 0 else torch.zeros_like(rest)
+            w = torch.cat([r, r.new_zeros(1, h)])
+            b = torch.cat([along, rest_norm[None]])
+            q = torch.cat([q @ basis, (q @ extra)[:, None]], dim=1)
+        return cls(weight=torch.cat([w, q @ w]).to(device, dtype), bias=torch.cat([b, q @ b]).to(device, dtype),
+                   width=int(w.shape[0]))
+
+    def cosines(self, hidden: Float[Tensor, "*bs H"], weights: Optional[Float[Tensor, "*rays S 1"]] = None
+                ) -> Float[Tensor, "*out M"]:
+        """Cosines with the directions: of the embedding at each point (``weights`` None; out = bs), or, with
+        ``weights``, of each ray's rendered embedding (:func:`render_clip_head`; ``hidden`` (*rays, S, H), out = rays)."""
+        out = torch.nn.functional.linear(hidden, self.weight, self.bias)
+        norm = torch.linalg.vector_norm(out[..., : self.width], dim=-1, keepdim=True).clamp_min(1e-12)
+        if weights is None:
+            return out[..., self.width:] / norm
+        summed = ((weights / norm).transpose(-1, -2) @ out).squeeze(-2)  # the weighted sum of unit embeddings
+        return summed[..., self.width:] / torch.linalg.vector_norm(summed[..., : self.width], dim=-1, keepdim=True).clamp_min(1e-12)
+
 
 def top_weight_samples(k: int, weights: Float[Tensor, "*rays S 1"], *per_sample: Tensor,
                        keep_total: bool = False) -> Tuple[Tensor, ...]:

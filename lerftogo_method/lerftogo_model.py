@@ -47,8 +47,8 @@ from lerftogo_method.dataparser import SCENE_UNITS_PER_METRE
 from lerftogo_method.depth_ranking import depth_ranking_loss
 from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, render_clip_head, render_features,
                                             top_weight_samples)
-from lerftogo_method.relevancy import (CANONICAL_NEGATIVES, DEFAULT_MAX_SEARCH_POINTS, ScaleSearchResult, relevancy,
-                                       subsampled_scale_search)
+from lerftogo_method.relevancy import (CANONICAL_NEGATIVES, DEFAULT_MAX_SEARCH_POINTS, ScaleSearchResult,
+                                       relevancy_from_cosines, subsampled_scale_search)
 from lerftogo_method.gradient_scaling import scale_gradients_by_distance
 from lerftogo_method.hash_encoding import HashEncoding
 from lerftogo_method.contraction import replace_scene_contractions
@@ -337,12 +337,14 @@ class LerfTogoModel(NerfactoModel):
     def _relevancy_fn(self, feats: Tensor, weights: Optional[Tensor], positives: Tensor) -> Callable[[float, Optional[Tensor]], Tensor]:
         """``(scale, index) -> relevancy`` of the rays (features (R, k, F) and weights (R, k, 1)) or points
         (features (N, F), ``weights`` None) ``index`` (all when None), in batches of ``language_chunk``: (n,) for one
-        positive embedding (D,), (P, n) for several (P, D), which share each batch's CLIP head."""
+        positive embedding (D,), (P, n) for several (P, D), which share each batch's CLIP head. The head's last
+        layer is folded with the positives and negatives (:class:`ClipReadout`): only their cosines are formed."""
         lf = self.language_field
         assert lf is not None
-        negatives = self._negatives()
         single = positives.dim() == 1
         pos = positives[None] if single else positives
+        readout = lf.clip_readout(torch.cat([pos, self._negatives().to(pos.device)]))
+        num_pos = len(pos)
 
         def at(scale: float, index: Optional[Tensor]) -> Tensor:
             f = feats if index is None else feats[index.to(feats.device)]
@@ -350,12 +352,8 @@ class LerfTogoModel(NerfactoModel):
             out = []
             for i in range(0, f.shape[0], self.config.language_chunk):
                 fc = f[i: i + self.config.language_chunk]
-                scale_m = torch.full((*fc.shape[:-1], 1), scale, device=fc.device)
-                if w is not None:
-                    emb = render_clip_head(w[i: i + self.config.language_chunk], lf.clip_head(fc, scale_m))
-                else:
-                    emb = lf.clip(fc, scale_m)
-                out.append(torch.stack([relevancy(emb, p, negatives) for p in pos]))
+                cos = readout.cosines(lf.clip_hidden(fc, scale), None if w is None else w[i: i + self.config.language_chunk]).float()
+                out.append(relevancy_from_cosines(cos[..., :num_pos].movedim(-1, 0), cos[..., num_pos:].unsqueeze(0)))
             rel = torch.cat(out, dim=1) if out else torch.zeros(len(pos), 0, device=feats.device)
             return rel[0] if single else rel
 

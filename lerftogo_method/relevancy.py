@@ -39,7 +39,15 @@ def relevancy(
     e = torch.nn.functional.normalize(embeddings.float(), dim=-1)
     pos = e @ torch.nn.functional.normalize(positive.float(), dim=-1)
     neg = e @ torch.nn.functional.normalize(negatives.float(), dim=-1).T
-    pairwise = torch.sigmoid(softmax_scale * (pos.unsqueeze(-1) - neg))  # = exp(a) / (exp(a) + exp(b))
+    return relevancy_from_cosines(pos, neg, softmax_scale)
+
+
+def relevancy_from_cosines(positive: Float[Tensor, "*bs"], negatives: Float[Tensor, "*bs K"],
+                           softmax_scale: float = LERF_SOFTMAX_SCALE) -> Float[Tensor, "*bs"]:
+    """:func:`relevancy` from the embedding's cosines with the positive and with each negative (what a language
+    field can read without forming the embedding: :class:`lerftogo_method.language_field.ClipReadout`). The two
+    broadcast: (P, N) positives' cosines against (1, N, K) gives every positive's relevancy at once."""
+    pairwise = torch.sigmoid(softmax_scale * (positive.unsqueeze(-1) - negatives))  # = exp(a) / (exp(a) + exp(b))
     return pairwise.min(dim=-1).values
 
 

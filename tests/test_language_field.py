@@ -1,12 +1,13 @@
+import pytest
 import torch
 
-from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, render_clip, render_clip_head,
-                                            render_features, top_weight_samples)
+from lerftogo_method.language_field import (ClipReadout, LanguageField, LanguageFieldConfig, render_clip,
+                                            render_clip_head, render_features, top_weight_samples)
 
 
-def _field(clip_dim=24, dino_grid=False):
+def _field(clip_dim=24, dino_grid=False, clip_num_layers=3):
     cfg = LanguageFieldConfig(num_levels=4, max_res=32, log2_hashmap_size=10, clip_hidden_dim=32, dino_hidden_dim=32,
-                              dino_grid=dino_grid)
+                              dino_grid=dino_grid, clip_num_layers=clip_num_layers)
     return LanguageField(cfg, clip_dim=clip_dim, aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]]))
 
 
@@ -100,3 +101,44 @@ def test_the_one_pass_renderer_equals_normalise_then_render_with_the_same_gradie
     (g_ref,) = torch.autograd.grad((ref * target).sum(), raw)
     (g_fused,) = torch.autograd.grad((fused * target).sum(), raw)
     assert torch.allclose(g_fused, g_ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("clip_dim,dino_grid,layers", [(24, False, 3), (64, False, 3), (64, True, 3), (64, False, 1)])
+def test_the_folded_readout_gives_the_cosines_of_the_normalised_and_rendered_head(clip_dim, dino_grid, layers):
+    """:class:`ClipReadout` reads a query's cosines off the CLIP head's last hidden layer: the same values as forming
+    each sample's unit embedding (points) or the rendered embedding (rays), for every direction, on a ray whose
+    samples nearly cancel and on one that hit nothing; in the head's own basis (output 24 wide, hidden 32) and in
+    the 33 dimensions a 64-wide output spans; with the DINO grid's features beside the CLIP grid's; and a head of one
+    layer (its input is the hidden vector)."""
+    torch.manual_seed(0)
+    field = _field(clip_dim=clip_dim, dino_grid=dino_grid, clip_num_layers=layers)
+    with torch.no_grad():  # a bias as large as the weights' output: its part outside W's columns must count
+        field.clip_net.layers[-1].bias.copy_(torch.randn(clip_dim))
+    directions = torch.randn(5, clip_dim)
+    unit = torch.nn.functional.normalize(directions, dim=-1)
+    readout = field.clip_readout(directions)
+    feats = field.grid_features(torch.rand(64, 8, 3) * 2 - 1).detach()
+    scale = torch.full((64, 8, 1), 0.07)
+    hidden = field.clip_hidden(feats, 0.07)
+    raw = field.clip_head(feats, scale).detach()
+    width = 32 if layers > 1 else 8 + 1  # the hidden layer, or the 4 levels x 2 features + the scale
+    assert hidden.shape == (64, 8, width)
+    assert isinstance(readout, ClipReadout) and readout.width == min(clip_dim, width + 1)
+    torch.testing.assert_close(readout.cosines(hidden[:, 0]), field.clip(feats[:, 0], scale[:, 0]) @ unit.T,
+                               atol=2e-6, rtol=0)
+    weights = torch.rand(64, 8, 1)
+    weights[0] = 0.0
+    torch.testing.assert_close(readout.cosines(hidden, weights), render_clip_head(weights, raw) @ unit.T,
+                               atol=2e-6, rtol=0)
+    # a ray whose two samples point largely opposite ways (the second's hidden vector is chosen to give about minus
+    # the first's embedding): the rendered sum is short, its cosines still those of the sum
+    last = field.clip_net.layers[-1]
+    w_, b_ = last.weight.detach(), last.bias.detach()
+    h1 = 10 * torch.rand(width)
+    h2 = -h1 - 2 * torch.linalg.pinv(w_) @ b_
+    h = torch.stack([h1, h2])[None]
+    e = h @ w_.T + b_
+    assert torch.nn.functional.cosine_similarity(e[0, 0], e[0, 1], dim=0) < -0.5
+    weights = torch.tensor([[[1.0], [0.9]]])
+    ref = render_clip_head(weights, e.detach()) @ unit.T
+    torch.testing.assert_close(readout.cosines(h, weights), ref, atol=2e-6, rtol=0)

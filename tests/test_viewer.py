@@ -198,6 +198,39 @@ def test_renders_compute_language_only_when_asked_and_only_where_asked():
     assert request.samples_per_ray == model.config.viewer_samples_per_ray == (32, 16, 16) and request.dino_pca
 
 
+def test_relevancy_read_off_the_folded_head_equals_rendering_the_embedding_first():
+    """The model's relevancy (rays with weights, and points) is LERF's relevancy of the rendered (or the point's)
+    unit embedding, for one phrase and for several at once: the folded last layer changes no value."""
+    from lerftogo_method.language_field import render_clip_head
+    from lerftogo_method.relevancy import relevancy
+
+    torch.manual_seed(0)
+    model = _untrained_model(48)  # wider than its 16-wide hidden layer: the readout works in 17 dimensions
+    model.eval()
+    lf = model.language_field
+    assert lf.clip_readout(torch.randn(3, 48)).width == 17
+    with torch.no_grad():
+        lf.clip_net.layers[-1].bias.normal_()
+        feats = lf.grid_features(torch.rand(300, 5, 3) * 2 - 1)
+        weights = torch.rand(300, 5, 1)
+        weights[3] = 0.0
+        embeds, negatives = model._encode(["blue mug", "handle"]), model._negatives()
+        index = torch.arange(0, 300, 7)
+        for scale in (0.01, 0.3):
+            scale_m = torch.full((300, 5, 1), scale)
+            rendered = render_clip_head(weights, lf.clip_head(feats, scale_m))
+            both = model._relevancy_fn(feats, weights, embeds)(scale, None)
+            assert both.shape == (2, 300)
+            for k in range(2):
+                expected = relevancy(rendered, embeds[k], negatives)
+                torch.testing.assert_close(both[k], expected, atol=1e-5, rtol=0)
+                torch.testing.assert_close(model._relevancy_fn(feats, weights, embeds[k])(scale, index), expected[index],
+                                           atol=1e-5, rtol=0)
+            points = lf.clip(feats[:, 0], scale_m[:, 0])
+            torch.testing.assert_close(model._relevancy_fn(feats[:, 0], None, embeds[1])(scale, None),
+                                       relevancy(points, embeds[1], negatives), atol=1e-5, rtol=0)
+
+
 def test_a_view_where_no_ray_hits_returns_the_same_keys_as_zeros():
     """An early model (or a view of empty space) hits nothing: callers still get every key they asked for."""
     from lerftogo_method.lerftogo_model import RenderRequest
