@@ -54,7 +54,8 @@ def scene_key(plan: RunPlan, scene: str) -> Dict[str, Any]:
 
         key.update(profile=c.profile, max_steps=c.max_steps,
                    training_config_sha256=training_identity(TrainingRequest(data=Path("data"), output_dir=Path("outputs"),
-                                                                            profile=c.profile, max_steps=c.max_steps)))
+                                                                            profile=c.profile, max_steps=c.max_steps,
+                                                                            seed=c.training_seed)))
     if plan.llm is not None:
         key["llm"] = [plan.llm.config.base_url, plan.llm.config.model, plan.llm.config.num_samples]
     return key
@@ -90,7 +91,7 @@ def train_scene(plan: RunPlan, scene: str, scene_dir: Path, capture_dir: Path, s
     c = plan.config
     train_dir = scene_dir / "train"
     request = TrainingRequest(data=capture_dir, output_dir=train_dir, profile=c.profile, max_steps=c.max_steps,
-                              experiment_name=scene, timestamp="run")
+                              experiment_name=scene, timestamp="run", seed=c.training_seed)
     settings = {"profile": c.profile, "max_steps": c.max_steps, "capture": dataclasses.asdict(c.capture),
                 "training_config_sha256": training_identity(request)}
     stamp = scene_dir / "train.json"

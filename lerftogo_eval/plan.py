@@ -96,6 +96,10 @@ class BenchConfig:
     """The single-scale ablation's CLIP scale (m): about a handle's size, between part and object scales."""
     max_steps: Optional[int] = None
     """Override the profile's training steps."""
+    training_seed: Optional[int] = None
+    """nerfstudio's ``--machine.seed`` for every scene's training (None: its default, 42). One cpu-fast training is one
+    draw: another seed trains another model from the same capture, which is how to tell a change's effect on a
+    suite from the draw's."""
     planner: str = "antipodal"
     """Grasp proposals for every variant: ``antipodal`` (built in) or ``contact-graspnet`` (cgn-pytorch)."""
     capture: CaptureSettings = dataclasses.field(default_factory=CaptureSettings)

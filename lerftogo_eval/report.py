@@ -104,7 +104,8 @@ def markdown(report: Dict[str, Any]) -> str:
     lines = [f"# LERF-TOGO benchmark — suite `{h['suite']}`, field `{h['field']}`", ""]
     lines += [f"- **Features:** {h['feature_note']}",
               f"- Feature source: {', '.join(h['feature_source']) or '–'}",
-              f"- Training profile: {h['profile'] or '– (no training: oracle field)'}",
+              f"- Training profile: {h['profile'] or '– (no training: oracle field)'}"
+              + (f", training seed {h['config']['training_seed']}" if h['profile'] and (h.get('config') or {}).get('training_seed') is not None else ""),
               f"- Capture: {h['capture']['note']}",
               f"- Motion planning (feasibility) against: {h.get('feasibility_points', 'scene-cloud')}",
               f"- Date: {h['date']}; {h['platform']}",

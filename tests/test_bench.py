@@ -301,3 +301,35 @@ def test_demo_summary_reports_a_query_that_found_no_object(tmp_path: Path) -> No
     _summary(report, tmp_path, 200.0, Console(file=out, width=400))
     text = out.getvalue()
     assert error in text and "correct object no, correct part no (no grasp to judge)" in text
+
+
+def test_a_training_seed_trains_another_model_and_keys_its_results(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--training-seed`` reaches the trainer (nerfstudio's ``machine.seed``) and the result key: a scene's stored
+    result or model is never reused for another draw, and the default is the trainer's own seed."""
+    import lerftogo_method.training as training
+    from lerftogo_eval.assets import scene_key, train_scene
+    from lerftogo_eval.plan import BenchConfig, make_plan
+
+    suite = load_suite("smoke")
+    scene = next(iter(suite.scenes))
+    plans = {s: make_plan(BenchConfig(suite="smoke", output=tmp_path / f"run{s}", field="nerf", training_seed=s), suite)
+             for s in (None, 42, 7)}
+    keys = {s: scene_key(p, scene)["training_config_sha256"] for s, p in plans.items()}
+    assert keys[None] == keys[42] != keys[7]
+    seen = []
+
+    def fake_train(request):
+        seen.append(request.seed)
+        config = Path(request.output_dir) / "config.yml"
+        config.parent.mkdir(parents=True, exist_ok=True)
+        config.write_text("x")
+        return config
+
+    monkeypatch.setattr(training, "train", fake_train)
+    monkeypatch.setattr(training, "find_checkpoint", lambda path: path)
+    for s in (7, 7, 8):
+        scene_dir = tmp_path / "scene"
+        scene_dir.mkdir(exist_ok=True)
+        plan = make_plan(BenchConfig(suite="smoke", output=tmp_path / "run", field="nerf", training_seed=s), suite)
+        train_scene(plan, scene, scene_dir, tmp_path / "capture", lambda msg: None)
+    assert seen == [7, 8]  # the second run with seed 7 reused the model; seed 8 trained anew
