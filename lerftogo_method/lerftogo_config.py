@@ -90,7 +90,7 @@ def lerftogo_paper_config() -> LerfTogoTrainerConfig:
 
 
 def lerftogo_cpu_config() -> LerfTogoTrainerConfig:
-    steps = 600
+    geometry_steps, steps = 600, 2400  # then 1 800 language-only steps on the frozen geometry (schedule.py)
     return LerfTogoTrainerConfig(
         method_name="lerftogo-cpu",
         steps_per_eval_batch=200,
@@ -124,13 +124,13 @@ def lerftogo_cpu_config() -> LerfTogoTrainerConfig:
                     {"hidden_dim": 16, "log2_hashmap_size": 15, "num_levels": 5, "max_res": 256, "use_linear": False},
                 ],
                 proposal_warmup=600,
-                schedule=StagedScheduleConfig(settle_steps=100, ramp_steps=250),
+                schedule=StagedScheduleConfig(settle_steps=100, ramp_steps=250, geometry_steps=geometry_steps),
                 language=LanguageFieldConfig(num_levels=12, log2_hashmap_size=16, clip_hidden_dim=128, dino_hidden_dim=128),
                 # Simulated poses are exact; for a real capture turn this back on (SO3xR3).
                 camera_optimizer=CameraOptimizerConfig(mode="off"),
             ),
         ),
-        optimizers=_optimizers(steps),
+        optimizers=_optimizers(geometry_steps),  # the learning rates of 600-step training, tail or not
         viewer=_viewer(num_rays_per_chunk=1 << 12),
         vis="viewer",
     )

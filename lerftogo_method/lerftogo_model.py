@@ -15,6 +15,8 @@ What differs from Nerfacto, and why:
 * image metrics are built on first use and LPIPS is never downloaded (:mod:`lerftogo_method.lazy_metrics`);
 * building the model keeps large freed CPU blocks in glibc's heap (:mod:`lerftogo_method.cpu_memory`;
   ``LERFTOGO_KEEP_FREED_MEMORY=0`` turns it off);
+* an optional language-only tail (``schedule.geometry_steps``): geometry frozen, each training pixel's samples
+  cached (:mod:`lerftogo_method.language_tail`), only the language field trains;
 * with a language field, a viewer query box (``object; part``) and a stable ``dino_pca`` colour output
   (:mod:`lerftogo_method.viewer_query`).
 
@@ -53,6 +55,7 @@ from lerftogo_method.gradient_scaling import scale_gradients_by_distance
 from lerftogo_method.hash_encoding import HashEncoding
 from lerftogo_method.contraction import replace_scene_contractions
 from lerftogo_method.cpu_memory import keep_freed_memory
+from lerftogo_method.language_tail import PIXEL_ID, TRAIN_PIXELS, FrozenSampleCache, Samples
 from lerftogo_method.lazy_metrics import lazy_image_metrics
 from lerftogo_method.schedule import StagedScheduleConfig
 from lerftogo_method.viewer_query import StableDinoPca, ViewerQuery, object_region_in_view
@@ -224,6 +227,10 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     """Rays (or points) per batch through the language heads at inference."""
     language_samples_per_ray: int = 8
     """In training, the language field runs on each ray's this many highest-weight samples only (0 = all)."""
+    language_tail_cache_mib: float = 1024.0
+    """The language-only tail keeps each training pixel's samples once found, if all pixels' fit in this many
+    MiB (20 bytes a sample: 50 MiB for the cpu-fast captures); otherwise every tail step renders the frozen
+    geometry again (half a full step's cost instead of a third)."""
     viewer_samples_per_ray: Optional[Tuple[int, ...]] = INFERENCE_SAMPLES_PER_RAY
     """Samples per ray of the viewer's renders (its frames and the query box); None: the trained counts. Eval
     images and ``ns-render`` keep the trained counts."""
@@ -252,6 +259,8 @@ class LerfTogoModel(NerfactoModel):
                 raise ValueError(f"far_plane_m must be positive (got {cfg.far_plane_m})")
             self.collider.far_plane = cfg.far_plane_m * self.scene_units_per_metre
         self.step = 0
+        self._train_pixels = int(metadata.get(TRAIN_PIXELS, 0))
+        self._tail_cache: Optional[FrozenSampleCache] = None
         self.clip_embed_dim: Optional[int] = metadata.get(CLIP_EMBED_DIM)
         self.text_encoder: Optional[Callable[[List[str]], Tensor]] = metadata.get(CLIP_TEXT_ENCODER)
         self.language_field: Optional[LanguageField] = None
@@ -395,13 +404,52 @@ class LerfTogoModel(NerfactoModel):
     def language_active(self) -> bool:
         return self.language_field is not None and (not self.training or self.config.schedule.language_active(self.step))
 
-    def _language_outputs(self, ray_bundle: RayBundle, ray_samples, weights: Tensor) -> Dict[str, Tensor]:
-        """Training: the language field rendered for every ray (CLIP at the supervising crop's scale, DINO)."""
+    def geometry_frozen(self) -> bool:
+        """Training in the language-only tail: past ``schedule.geometry_steps`` with the language field on (a model
+        without one, or before its language starts, keeps training geometry)."""
+        return self.training and self.config.schedule.geometry_frozen(self.step) and self.language_active()
+
+    def _frozen_samples(self, ray_bundle: RayBundle) -> Samples:
+        """The rays' ``language_samples_per_ray`` heaviest samples under the frozen geometry (density only)."""
+        with torch.no_grad():
+            ray_samples, _, _ = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
+            density, _ = self.field.get_density(ray_samples)
+            weights = ray_samples.get_weights(density)
+            positions = ray_samples.frustums.get_positions()
+            dist = (ray_samples.frustums.starts + ray_samples.frustums.ends) / 2
+            return top_weight_samples(self.config.language_samples_per_ray, weights, positions, dist, keep_total=True)
+
+    def _language_tail_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor]:
+        """A tail step: the language field on each language ray's frozen samples, cached by training pixel."""
+        meta = ray_bundle.metadata or {}
+        if LANGUAGE_RAY in meta:  # the datamanager supervises a subset of the batch's rays
+            ray_bundle = ray_bundle[meta[LANGUAGE_RAY][..., 0].nonzero()[:, 0]]
+            meta = ray_bundle.metadata or {}
+        if PIXEL_ID in meta and self._train_pixels:
+            if self._tail_cache is None:
+                k = min(self.config.language_samples_per_ray or self.config.num_nerf_samples_per_ray,
+                        self.config.num_nerf_samples_per_ray)
+                self._tail_cache = FrozenSampleCache(self._train_pixels, k, int(self.config.language_tail_cache_mib * 2**20))
+            samples = self._tail_cache.lookup(meta[PIXEL_ID][..., 0], lambda rows: self._frozen_samples(ray_bundle[rows]))
+        else:  # rays without a training pixel to key on: the frozen geometry rendered again
+            samples = self._frozen_samples(ray_bundle)
+        return self._render_training_language(*samples, meta.get("clip_crop_angle"))
+
+    def _render_training_language(self, weights: Tensor, positions: Tensor, dist: Tensor, angle: Optional[Tensor]) -> Dict[str, Tensor]:
+        """DINO, and CLIP at each ray's supervising crop scale, rendered from the given samples."""
         lf = self.language_field
         assert lf is not None
+        feats = lf.grid_features(positions)
+        outputs = {"dino": render_features(weights, lf.dino(feats))}
+        if angle is not None:
+            scale_m = angle[..., None, :] * dist / self.scene_units_per_metre
+            outputs["clip"] = render_clip_head(weights, lf.clip_head(feats, scale_m))
+        return outputs
+
+    def _language_outputs(self, ray_bundle: RayBundle, ray_samples, weights: Tensor) -> Dict[str, Tensor]:
+        """Training: the language field rendered for every ray (CLIP at the supervising crop's scale, DINO)."""
         weights = weights.detach()
         positions = ray_samples.frustums.get_positions().detach()
-        outputs: Dict[str, Tensor] = {}
         meta = ray_bundle.metadata or {}
         if self.training:
             dist = ((ray_samples.frustums.starts + ray_samples.frustums.ends) / 2).detach()
@@ -412,12 +460,7 @@ class LerfTogoModel(NerfactoModel):
                 angle = None if angle is None else angle[rows]
             weights, positions, dist = top_weight_samples(self.config.language_samples_per_ray, weights, positions, dist,
                                                           keep_total=True)
-            feats = lf.grid_features(positions)
-            outputs["dino"] = render_features(weights, lf.dino(feats))
-            if angle is not None:
-                scale_m = angle[..., None, :] * dist / self.scene_units_per_metre
-                outputs["clip"] = render_clip_head(weights, lf.clip_head(feats, scale_m))
-            return outputs
+            return self._render_training_language(weights, positions, dist, angle)
         raise RuntimeError("inference renders language through render_camera, not per ray batch")
 
     def _language_samples(self, ray_samples, weights: Tensor) -> Dict[str, Tensor]:
@@ -625,6 +668,10 @@ class LerfTogoModel(NerfactoModel):
         ``depth_spread`` the interquartile range of its weight distribution; ``sampler`` replaces the trained
         proposal sampler (:meth:`sampler_for`)."""
         if self.training:
+            if self.geometry_frozen():
+                with torch.no_grad():
+                    self.camera_optimizer.apply_to_raybundle(ray_bundle)
+                return self._language_tail_outputs(ray_bundle)
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
         sampler = sampler if sampler is not None else self.proposal_sampler
         ray_samples, weights_list, ray_samples_list = sampler(ray_bundle, density_fns=self.density_fns)
@@ -695,8 +742,9 @@ class LerfTogoModel(NerfactoModel):
                                   min_mono_gap=self.config.depth_ranking_min_mono_gap)
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
-        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
-        if self.training and "mono_depth" in batch and "depth_ranking_pairs" in batch:
+        frozen = self.geometry_frozen()
+        loss_dict = {} if frozen else super().get_loss_dict(outputs, batch, metrics_dict)
+        if self.training and not frozen and "mono_depth" in batch and "depth_ranking_pairs" in batch:
             weight = self.depth_ranking_weight(self.step)
             if weight > 0:
                 loss_dict["depth_ranking_loss"] = weight * self._ranking_loss(outputs, batch)
@@ -710,6 +758,8 @@ class LerfTogoModel(NerfactoModel):
         return loss_dict
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        if self.geometry_frozen():  # a tail step renders no colour
+            return {"language_tail_rendered_rays": torch.tensor(float(self._tail_cache.rendered if self._tail_cache else 0))}
         metrics = super().get_metrics_dict(outputs, batch)
         if self.training:
             metrics["depth_ranking_weight"] = torch.tensor(self.depth_ranking_weight(self.step))

@@ -206,3 +206,100 @@ def test_crop_size_sampling_must_be_known():
 
     with pytest.raises(ValueError, match="crop_size_sampling"):
         LerfTogoDataManagerConfig(crop_size_sampling="linear").setup(device="cpu")  # type: ignore[arg-type]
+
+
+# -- the language-only tail (schedule.geometry_steps) --------------------------------------------------------
+def test_frozen_sample_cache_renders_each_pixel_once():
+    from lerftogo_method.language_tail import FrozenSampleCache
+
+    calls = []
+
+    def render(ids_of):
+        def fn(rows):
+            calls.append(ids_of[rows].tolist())
+            ids = ids_of[rows].float()
+            return ids[:, None, None].expand(-1, 2, 1) * 1.0, ids[:, None, None].expand(-1, 2, 3) + 0.5, -ids[:, None, None].expand(-1, 2, 1)
+        return fn
+
+    cache = FrozenSampleCache(num_pixels=10, samples_per_ray=2, max_bytes=10**6)
+    first = torch.tensor([3, 7, 3])
+    w, p, d = cache.lookup(first, render(first))
+    assert calls == [[3, 7, 3]] and cache.rendered == 3
+    assert w.shape == (3, 2, 1) and p.shape == (3, 2, 3) and d.shape == (3, 2, 1)
+    second = torch.tensor([7, 1, 3])
+    w, p, d = cache.lookup(second, render(second))
+    assert calls[-1] == [1]  # 7 and 3 come from the cache
+    assert torch.equal(w[:, 0, 0], torch.tensor([7.0, 1.0, 3.0])) and torch.equal(p[:, 1, 2], torch.tensor([7.5, 1.5, 3.5]))
+    assert torch.equal(d[:, 0, 0], -torch.tensor([7.0, 1.0, 3.0]))
+    with pytest.raises(IndexError):
+        cache.lookup(torch.tensor([10]), render(torch.tensor([10])))
+    small = FrozenSampleCache(num_pixels=10, samples_per_ray=2, max_bytes=10 * 2 * 20 - 1)  # one byte short
+    assert not small.enabled
+    small.lookup(first, render(first))
+    small.lookup(first, render(first))
+    assert calls[-2:] == [[3, 7, 3], [3, 7, 3]] and small.rendered == 6
+
+
+def test_the_tail_trains_language_alone_from_cached_frozen_samples(mugs_capture: Path):
+    """Past ``geometry_steps`` a step renders no colour, has only the language losses, leaves every geometry
+    parameter without a gradient, renders a pixel's frozen geometry once, and feeds the language field the very
+    samples a step before the tail would (sampler made deterministic to compare)."""
+    from lerftogo_method.language_tail import PIXEL_ID, TRAIN_PIXELS
+
+    torch.set_num_threads(1)
+    config, dm = _datamanager(mugs_capture, rays=64)
+    config.pipeline.model.schedule.geometry_steps = 200
+    model = config.pipeline.model.setup(scene_box=dm.train_dataset.scene_box, num_train_data=len(dm.train_dataset),
+                                        metadata=dm.train_dataset.metadata, device="cpu")
+    height, width = int(dm.train_dataset.cameras.height[0]), int(dm.train_dataset.cameras.width[0])
+    assert dm.train_dataset.metadata[TRAIN_PIXELS] == len(dm.train_dataset) * height * width
+    ray_bundle, batch = dm.next_train(0)
+    cam, y, x = (batch["indices"][:, i].long() for i in range(3))
+    assert torch.equal(ray_bundle.metadata[PIXEL_ID][:, 0], (cam * height + y) * width + x)
+    model.train()
+    model.proposal_sampler.eval()  # no stratified jitter: both passes draw the same samples
+    model.step = 199
+    assert not model.geometry_frozen()
+    before = model(model.collider(ray_bundle))
+    model.step = 200
+    assert model.geometry_frozen()
+    tail = model(model.collider(ray_bundle))
+    assert set(tail) == {"clip", "dino"}
+    assert torch.allclose(tail["clip"], before["clip"], atol=1e-5) and torch.allclose(tail["dino"], before["dino"], atol=1e-5)
+    losses = model.get_loss_dict(tail, batch, model.get_metrics_dict(tail, batch))
+    assert set(losses) == {"clip_loss", "dino_loss"}
+    sum(losses.values()).backward()
+    assert all(p.grad is None for p in model.field.parameters()) and all(p.grad is None for p in model.proposal_networks.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.language_field.parameters())
+    rendered = model._tail_cache.rendered
+    assert rendered == len(torch.unique(ray_bundle.metadata[PIXEL_ID]))  <= 64
+    again = model(model.collider(ray_bundle))
+    assert model._tail_cache.rendered == rendered  # every pixel came from the cache
+    assert torch.allclose(again["clip"], tail["clip"]) and torch.allclose(again["dino"], tail["dino"])
+
+
+def test_a_model_without_language_keeps_training_geometry_past_geometry_steps(mugs_capture: Path):
+    from lerftogo_method.lerftogo_config import lerftogo_cpu_config
+
+    torch.set_num_threads(1)
+    config = lerftogo_cpu_config()
+    dm_config = config.pipeline.datamanager
+    dm_config.data = mugs_capture
+    dm_config.train_num_rays_per_batch = 64
+    dm_config.clip_extractor = None
+    dm = dm_config.setup(device="cpu", test_mode="val")
+    model = config.pipeline.model.setup(scene_box=dm.train_dataset.scene_box, num_train_data=len(dm.train_dataset),
+                                        metadata=dm.train_dataset.metadata, device="cpu")
+    ray_bundle, batch = dm.next_train(0)
+    model.train()
+    model.step = config.pipeline.model.schedule.geometry_steps + 1
+    assert not model.geometry_frozen()
+    outputs = model(model.collider(ray_bundle))
+    assert "rgb" in outputs and "rgb_loss" in model.get_loss_dict(outputs, batch, model.get_metrics_dict(outputs, batch))
+
+
+def test_geometry_steps_must_be_positive():
+    from lerftogo_method.schedule import StagedScheduleConfig
+
+    with pytest.raises(ValueError, match="geometry_steps"):
+        StagedScheduleConfig(geometry_steps=0)
