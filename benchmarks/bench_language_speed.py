@@ -6,7 +6,9 @@
 One simulated Mugs capture; ``lerftogo-cpu`` trainers on it at the same rays per batch: one with the
 oracle language field (``oracle-clip`` + ``oracle-dino``, supervised from step 0) as the profile sets
 it up (``language_samples_per_ray`` highest-weight samples per ray, ``language_rays_per_batch`` rays),
-one geometry-only and, with ``--all-samples``, one whose language field runs on every sample of every
+one geometry-only, one in the language-only tail (geometry frozen, ``schedule.geometry_steps``; its cache of
+frozen samples filled with every training pixel before timing, so its steps are the tail's steady state) and,
+with ``--all-samples``, one whose language field runs on every sample of every
 ray (the behaviour before those two settings existed). All run the full geometry loss (the model's step
 is set past the staged schedule, so depth ranking is on) and their iterations are interleaved after a
 warm-up, so machine noise hits all alike; the table gives the median seconds per step and the ratios.
@@ -56,9 +58,10 @@ def _timed(fn: Callable[[], object], device: str) -> float:
 
 
 ALL_SAMPLES = "with language, all samples"
+TAIL = "language-only tail"
 
 
-def _trainer(request, all_samples: bool = False):
+def _trainer(request, all_samples: bool = False, tail: bool = False):
     from lerftogo_method.training import trainer_config
 
     config = trainer_config(request)
@@ -66,9 +69,29 @@ def _trainer(request, all_samples: bool = False):
     if all_samples:
         config.pipeline.model.language_samples_per_ray = 0
         config.pipeline.datamanager.language_rays_per_batch = None
+    config.pipeline.model.schedule.geometry_steps = 1 if tail else None  # the timed steps are past it, or never
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     return trainer
+
+
+def _warm_tail_cache(trainer, chunk: int = 4096) -> int:
+    """Put every training pixel's frozen samples in the tail's cache (what the tail's first visits do), so the
+    timed tail steps are the steady state; returns the rays rendered."""
+    from lerftogo_method.language_tail import PIXEL_ID, pixel_ids
+
+    dm, model = trainer.pipeline.datamanager, trainer.pipeline.model
+    height, width = dm.pixel_grid
+    grid = torch.meshgrid(torch.arange(len(dm.train_dataset)), torch.arange(height), torch.arange(width), indexing="ij")
+    indices = torch.stack(grid, dim=-1).reshape(-1, 3)
+    model.train()
+    model.step = 10_000
+    with torch.no_grad():
+        for part in indices.split(chunk):
+            bundle = dm.train_ray_generator(part.to(dm.device))
+            bundle.metadata[PIXEL_ID] = pixel_ids(part, dm.pixel_grid).to(bundle.origins.device)
+            model(bundle)
+    return model._tail_cache.rendered
 
 
 def _camera_at(cameras, index: int, width: int, height: int):
@@ -217,16 +240,18 @@ def main() -> None:
                       language_start=0, device=args.device)
         trainers = {}
         try:
-            kinds = [("with language", "profile"), ("geometry only", None)]
+            kinds = [("with language", "profile"), ("geometry only", None), (TAIL, "profile")]
             if args.all_samples:
                 kinds.append((ALL_SAMPLES, "profile"))
             for name, extractors in kinds:
                 CONSOLE.print(f"setting up the {name} trainer")
                 trainers[name] = _trainer(TrainingRequest(**common, clip_extractor=extractors, dino_extractor=extractors,
                                                           timestamp=name.replace(" ", "-").replace(",", "")),
-                                          all_samples=name == ALL_SAMPLES)
+                                          all_samples=name == ALL_SAMPLES, tail=name == TAIL)
             assert trainers["with language"].pipeline.model.language_field is not None
             assert trainers["geometry only"].pipeline.model.language_field is None
+            CONSOLE.print("filling the tail's cache with every training pixel")
+            cached = _warm_tail_cache(trainers[TAIL])
 
             times: Dict[str, List[float]] = {name: [] for name in trainers}
             CONSOLE.print(f"training: {args.warmup} warm-up + {args.steps} timed steps each, interleaved")
@@ -255,6 +280,8 @@ def main() -> None:
         "language_settings": settings,
         "step_s": {"with_language": step_s["with language"], "geometry_only": step_s["geometry only"]},
         "step_ratio_language_over_geometry": ratio,
+        "tail": {"step_s": step_s[TAIL], "ratio_over_with_language": step_s[TAIL] / step_s["with language"],
+                 "cached_pixels": cached, "rendered_while_timed": trainers[TAIL].pipeline.model._tail_cache.rendered - cached},
     }
     if ALL_SAMPLES in step_s:
         results["step_s"]["with_language_all_samples"] = step_s[ALL_SAMPLES]
@@ -269,6 +296,8 @@ def main() -> None:
     table.add_row(f"train s/step, with language ({settings['language_samples_per_ray'] or 'all'} samples/ray, "
                   f"{settings['language_rays_per_batch'] or 'all'} rays)", f"{step_s['with language']:.3f}")
     table.add_row("ratio with / without", f"{ratio:.2f}x")
+    table.add_row(f"train s/step, language-only tail (frozen geometry, {cached} pixels cached)", f"{step_s[TAIL]:.3f}")
+    table.add_row("ratio tail / with language", f"{results['tail']['ratio_over_with_language']:.2f}x")
     if ALL_SAMPLES in step_s:
         table.add_row("train s/step, with language on all samples of all rays", f"{step_s[ALL_SAMPLES]:.3f}")
         table.add_row("ratio all samples / without", f"{results['step_ratio_all_samples_over_geometry']:.2f}x")

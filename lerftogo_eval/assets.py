@@ -40,6 +40,16 @@ def write_json(path: Path, obj: Any) -> None:
     write_atomic(path, (json.dumps(jsonable(obj), indent=2) + "\n").encode())
 
 
+def training_request(plan: RunPlan, data: Path, output_dir: Path, **run: Any):
+    """The ``TrainingRequest`` of a scene's model under ``plan``: the one place the bench's training options
+    (profile, steps, seed) reach training, for the result key and the training alike; ``run`` names the run."""
+    from lerftogo_method.training import TrainingRequest
+
+    c = plan.config
+    return TrainingRequest(data=data, output_dir=output_dir, profile=c.profile, max_steps=c.max_steps,
+                           seed=c.training_seed, **run)
+
+
 def scene_key(plan: RunPlan, scene: str) -> Dict[str, Any]:
     """Everything a scene's result depends on; a stored result is reused only when this matches."""
     c = plan.config
@@ -50,12 +60,10 @@ def scene_key(plan: RunPlan, scene: str) -> Dict[str, Any]:
            "feasibility_points": c.feasibility_points, "planner": c.planner,
            "judging": dataclasses.asdict(c.judging)}
     if c.field == "nerf":
-        from lerftogo_method.training import TrainingRequest, training_identity
+        from lerftogo_method.training import training_identity
 
         key.update(profile=c.profile, max_steps=c.max_steps,
-                   training_config_sha256=training_identity(TrainingRequest(data=Path("data"), output_dir=Path("outputs"),
-                                                                            profile=c.profile, max_steps=c.max_steps,
-                                                                            seed=c.training_seed)))
+                   training_config_sha256=training_identity(training_request(plan, Path("data"), Path("outputs"))))
     if plan.llm is not None:
         key["llm"] = [plan.llm.config.base_url, plan.llm.config.model, plan.llm.config.num_samples]
     return key
@@ -86,12 +94,11 @@ def train_scene(plan: RunPlan, scene: str, scene_dir: Path, capture_dir: Path, s
     """The trained model's ``config.yml``, reused when a finished one with the same settings exists: the same
     profile, steps and capture, and the same trainer configuration (:func:`training_identity`), so a profile
     edited in the code since then trains anew instead of reusing a model of the old one."""
-    from lerftogo_method.training import TrainingRequest, find_checkpoint, train, training_identity
+    from lerftogo_method.training import find_checkpoint, train, training_identity
 
     c = plan.config
     train_dir = scene_dir / "train"
-    request = TrainingRequest(data=capture_dir, output_dir=train_dir, profile=c.profile, max_steps=c.max_steps,
-                              experiment_name=scene, timestamp="run", seed=c.training_seed)
+    request = training_request(plan, capture_dir, train_dir, experiment_name=scene, timestamp="run")
     settings = {"profile": c.profile, "max_steps": c.max_steps, "capture": dataclasses.asdict(c.capture),
                 "training_config_sha256": training_identity(request)}
     stamp = scene_dir / "train.json"

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from lerftogo_method.dataparser import LerfTogoDataParserConfig
 from lerftogo_method.depth_ranking import DepthRankingPixelSamplerConfig
-from lerftogo_method.language_tail import PIXEL_ID, TRAIN_PIXELS
+from lerftogo_method.language_tail import PIXEL_ID, TRAIN_PIXELS, pixel_ids
 from lerftogo_method.lerftogo_model import CLIP_EMBED_DIM, CLIP_TEXT_ENCODER, LANGUAGE_RAY
 from lerftogo_method.features import (DatasetFeatures, FeatureExtractionOptions, extract_dataset_features, make_clip_extractor,
                                       pixel_centers, sample_patch_grid)
@@ -97,8 +97,9 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
             if CLIP_EMBED_DIM not in meta:  # a loaded model (no extraction): the encoder tells its width
                 meta[CLIP_EMBED_DIM] = int(self.encode_text(["object"]).shape[-1])
             cameras = self.train_dataset.cameras
-            self._pixel_grid = (int(cameras.height.max()), int(cameras.width.max()))
-            meta[TRAIN_PIXELS] = len(self.train_dataset) * self._pixel_grid[0] * self._pixel_grid[1]
+            # (H, W) of the largest training image: the grid of the rays' pixel ids (language_tail.pixel_ids)
+            self.pixel_grid = (int(cameras.height.max()), int(cameras.width.max()))
+            meta[TRAIN_PIXELS] = len(self.train_dataset) * self.pixel_grid[0] * self.pixel_grid[1]
 
     @property
     def language_enabled(self) -> bool:
@@ -195,9 +196,7 @@ class LerfTogoDataManager(VanillaDataManager[LerfTogoDataset]):
             if ray_bundle.metadata is None:
                 ray_bundle.metadata = {}
             ray_bundle.metadata["clip_crop_angle"] = angle
-            height, width = self._pixel_grid  # the language-only tail caches frozen samples by pixel
-            cams, ys, xs = (batch["indices"][:, i].long().to(device) for i in range(3))
-            ray_bundle.metadata[PIXEL_ID] = ((cams * height + ys) * width + xs)[:, None]
+            ray_bundle.metadata[PIXEL_ID] = pixel_ids(batch["indices"], self.pixel_grid).to(device)  # the tail's cache key
             if subset:
                 chosen = torch.zeros((n, 1), dtype=torch.bool, device=device)
                 chosen[first:] = True

@@ -32,6 +32,14 @@ BYTES_PER_SAMPLE = 5 * 4
 """float32 weight, position (3) and distance."""
 
 
+def pixel_ids(indices: Int[Tensor, "R 3"], grid: Tuple[int, int]) -> Int[Tensor, "R 1"]:
+    """:data:`PIXEL_ID` of rays given as nerfstudio's ``(image, y, x)`` batch indices, on a ``grid`` of the
+    largest training image's ``(H, W)``."""
+    height, width = grid
+    image, y, x = (indices[:, i].long() for i in range(3))
+    return ((image * height + y) * width + x)[:, None]
+
+
 class FrozenSampleCache:
     """Each training pixel's samples once rendered, up to ``max_bytes``; beyond that every lookup renders."""
 

@@ -7,7 +7,8 @@ and leave nerfstudio's global event writers clean for the next run.
 Profiles:
 
 * ``cpu-fast`` — ``lerftogo-cpu`` (oracle depth prior; ``oracle-clip`` + ``oracle-dino`` unless told
-  otherwise) with 600 steps of 1024 rays: what this project's 2-core machines can afford.
+  otherwise) with 2 400 steps of 1024 rays, the last 1 800 training the language field alone on the frozen
+  geometry: what this project's 2-core machines can afford.
 * ``paper`` — ``lerftogo`` (OpenCLIP ViT-B/16 + DINO ViT-S/8, ZoeDepth, 2k steps of 4096 rays): a GPU
   job that needs the pretrained weights.
 """
@@ -47,6 +48,9 @@ class TrainingRequest:
     dino_extractor: Optional[str] = "profile"
     language_start: Optional[int] = None
     """Step at which the language field starts (the profile's schedule otherwise)."""
+    geometry_steps: Optional[int] = None
+    """Steps that train geometry before the language-only tail (the profile's otherwise; ``cpu-fast``: 600 of
+    2 400). A value at or past the step count trains geometry to the end."""
     device: Optional[str] = None
     """``cpu`` or ``cuda`` (nerfstudio's ``--machine.device-type``); the profile's default otherwise."""
     experiment_name: Optional[str] = None
@@ -85,6 +89,8 @@ def trainer_config(request: TrainingRequest, check_data: bool = True) -> Trainer
         dm.dino_extractor = request.dino_extractor
     if request.language_start is not None:
         config.pipeline.model.schedule.language_start = int(request.language_start)
+    if request.geometry_steps is not None:
+        config.pipeline.model.schedule.geometry_steps = int(request.geometry_steps)
     if request.device is not None:
         config.machine.device_type = request.device  # type: ignore[assignment]
     if request.seed is not None:

@@ -148,3 +148,28 @@ def test_training_identity_follows_the_configuration_not_the_paths(monkeypatch: 
 
     monkeypatch.setattr(training, "lerftogo_cpu_config", edited)
     assert base != training_identity(TrainingRequest(data=Path("a"), output_dir=Path("x"), experiment_name="mugs"))
+
+
+def test_the_language_tail_leaves_geometry_as_it_was_and_trains_language(tmp_path: Path):
+    """Trained through nerfstudio's trainer (optimizers, schedulers, checkpoint): 3 steps, then 3 more in the
+    language-only tail, against the same seeded run stopped after 3: the same geometry weights to the bit, other
+    language weights."""
+    import torch
+
+    from lerftogo_method.training import TrainingRequest, find_checkpoint, train
+    from robot.sim.capture import SimCaptureConfig, run_sim_capture
+
+    capture = tmp_path / "mugs"
+    run_sim_capture(SimCaptureConfig(scene="mugs", output=capture, width=96, height=54, num_frames=8, seed=0, progress=False))
+
+    def weights(name: str, steps: int) -> dict:
+        config = train(TrainingRequest(data=capture, output_dir=tmp_path / name, max_steps=steps, rays_per_batch=256,
+                                       language_start=0, geometry_steps=3, timestamp="run"))
+        return torch.load(find_checkpoint(config), map_location="cpu", weights_only=False)["pipeline"]
+
+    three, six = weights("three", 3), weights("six", 6)
+    language = [k for k in three if ".language_field." in k]
+    geometry = [k for k in three if k not in language and three[k].is_floating_point()]
+    assert language and any(".field." in k for k in geometry) and any("proposal_networks" in k for k in geometry)
+    assert all(torch.equal(three[k], six[k]) for k in geometry)
+    assert not all(torch.equal(three[k], six[k]) for k in language)
