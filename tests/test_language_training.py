@@ -240,14 +240,15 @@ def test_frozen_sample_cache_renders_each_pixel_once():
     assert calls[-2:] == [[3, 7, 3], [3, 7, 3]] and small.rendered == 6
 
 
-def test_the_tail_trains_language_alone_from_cached_frozen_samples(mugs_capture: Path):
+@pytest.mark.parametrize("language_rays", [None, 24])
+def test_the_tail_trains_language_alone_from_cached_frozen_samples(mugs_capture: Path, language_rays):
     """Past ``geometry_steps`` a step renders no colour, has only the language losses, leaves every geometry
     parameter without a gradient, renders a pixel's frozen geometry once, and feeds the language field the very
     samples a step before the tail would (sampler made deterministic to compare)."""
     from lerftogo_method.language_tail import PIXEL_ID, TRAIN_PIXELS
 
     torch.set_num_threads(1)
-    config, dm = _datamanager(mugs_capture, rays=64)
+    config, dm = _datamanager(mugs_capture, rays=64, language_rays=language_rays)
     config.pipeline.model.schedule.geometry_steps = 200
     model = config.pipeline.model.setup(scene_box=dm.train_dataset.scene_box, num_train_data=len(dm.train_dataset),
                                         metadata=dm.train_dataset.metadata, device="cpu")
@@ -272,7 +273,8 @@ def test_the_tail_trains_language_alone_from_cached_frozen_samples(mugs_capture:
     assert all(p.grad is None for p in model.field.parameters()) and all(p.grad is None for p in model.proposal_networks.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.language_field.parameters())
     rendered = model._tail_cache.rendered
-    assert rendered == len(torch.unique(ray_bundle.metadata[PIXEL_ID]))  <= 64
+    supervised = ray_bundle.metadata[PIXEL_ID][-(language_rays or 64):]  # the language rays: the batch's last
+    assert rendered == len(torch.unique(supervised)) <= (language_rays or 64)
     again = model(model.collider(ray_bundle))
     assert model._tail_cache.rendered == rendered  # every pixel came from the cache
     assert torch.allclose(again["clip"], tail["clip"]) and torch.allclose(again["dino"], tail["dino"])
