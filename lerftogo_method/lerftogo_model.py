@@ -409,15 +409,19 @@ class LerfTogoModel(NerfactoModel):
         without one, or before its language starts, keeps training geometry)."""
         return self.training and self.config.schedule.geometry_frozen(self.step) and self.language_active()
 
+    def _heaviest_samples(self, ray_samples, weights: Tensor) -> Samples:
+        """Each ray's ``language_samples_per_ray`` heaviest samples (weights kept to the ray's total), detached:
+        what the language field trains on, in a tail step or not."""
+        positions = ray_samples.frustums.get_positions().detach()
+        dist = ((ray_samples.frustums.starts + ray_samples.frustums.ends) / 2).detach()
+        return top_weight_samples(self.config.language_samples_per_ray, weights.detach(), positions, dist, keep_total=True)
+
     def _frozen_samples(self, ray_bundle: RayBundle) -> Samples:
-        """The rays' ``language_samples_per_ray`` heaviest samples under the frozen geometry (density only)."""
+        """The rays' heaviest samples under the frozen geometry (proposal sampler and density only)."""
         with torch.no_grad():
             ray_samples, _, _ = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
             density, _ = self.field.get_density(ray_samples)
-            weights = ray_samples.get_weights(density)
-            positions = ray_samples.frustums.get_positions()
-            dist = (ray_samples.frustums.starts + ray_samples.frustums.ends) / 2
-            return top_weight_samples(self.config.language_samples_per_ray, weights, positions, dist, keep_total=True)
+            return self._heaviest_samples(ray_samples, ray_samples.get_weights(density))
 
     def _language_tail_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor]:
         """A tail step: the language field on each language ray's frozen samples, cached by training pixel."""
@@ -448,19 +452,14 @@ class LerfTogoModel(NerfactoModel):
 
     def _language_outputs(self, ray_bundle: RayBundle, ray_samples, weights: Tensor) -> Dict[str, Tensor]:
         """Training: the language field rendered for every ray (CLIP at the supervising crop's scale, DINO)."""
-        weights = weights.detach()
-        positions = ray_samples.frustums.get_positions().detach()
         meta = ray_bundle.metadata or {}
         if self.training:
-            dist = ((ray_samples.frustums.starts + ray_samples.frustums.ends) / 2).detach()
             angle = meta.get("clip_crop_angle")
             if LANGUAGE_RAY in meta:  # the datamanager supervises a subset of the batch's rays
                 rows = meta[LANGUAGE_RAY][..., 0].nonzero()[:, 0]
-                weights, positions, dist = weights[rows], positions[rows], dist[rows]
+                ray_samples, weights = ray_samples[rows], weights[rows]
                 angle = None if angle is None else angle[rows]
-            weights, positions, dist = top_weight_samples(self.config.language_samples_per_ray, weights, positions, dist,
-                                                          keep_total=True)
-            return self._render_training_language(weights, positions, dist, angle)
+            return self._render_training_language(*self._heaviest_samples(ray_samples, weights), angle)
         raise RuntimeError("inference renders language through render_camera, not per ray batch")
 
     def _language_samples(self, ray_samples, weights: Tensor) -> Dict[str, Tensor]:
