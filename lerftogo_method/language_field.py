@@ -95,12 +95,49 @@ class LanguageField(nn.Module):
         inp = torch.cat([features, scale_m * SCALE_INPUT_PER_METRE], dim=-1)
         return self.clip_net(inp.view(-1, inp.shape[-1])).view(*features.shape[:-1], -1)
 
+    def clip_trunk(self, features: Float[Tensor, "*bs F"], scale_m: Float[Tensor, "*bs 1"]) -> Float[Tensor, "*bs H"]:
+        """The CLIP head up to (not including) its last layer, each row at its own scale (a one-layer head: its
+        input). :meth:`render_clip` applies the last layer per ray instead of per sample."""
+        features = self._clip_features(features)
+        x = torch.cat([features, scale_m * SCALE_INPUT_PER_METRE], dim=-1)
+        x = x.view(-1, x.shape[-1])
+        net = self.clip_net
+        for layer in net.layers[:-1]:
+            x = net.activation(layer(x))
+        return x.view(*features.shape[:-1], -1)
+
+    def render_clip(self, weights: Float[Tensor, "*rays S 1"], features: Float[Tensor, "*rays S F"],
+                    scale_m: Float[Tensor, "*rays S 1"]) -> Float[Tensor, "*rays D"]:
+        """Each ray's rendered CLIP embedding (LERF's renderer: the weighted mean of the samples' normalised
+        embeddings, renormalised), equal to ``render_clip_head(weights, clip_head(...))`` up to float rounding
+        but with the head's last, widest layer applied once per ray (:func:`render_clip_through_last_layer`)."""
+        net = self.clip_net
+        assert net.out_activation is None and not net.skip_connections, "the fold needs a plain MLP with a linear last layer"
+        last = net.layers[-1]
+        return render_clip_through_last_layer(weights, self.clip_trunk(features, scale_m), last.weight, last.bias)
+
     def clip(self, features: Float[Tensor, "*bs F"], scale_m: Float[Tensor, "*bs 1"]) -> Float[Tensor, "*bs D"]:
         return torch.nn.functional.normalize(self.clip_head(features, scale_m), dim=-1)
 
     def dino(self, features: Float[Tensor, "*bs F"]) -> Float[Tensor, "*bs 128"]:
         features = self._dino_features(features)
         return self.dino_net(features.view(-1, features.shape[-1])).view(*features.shape[:-1], -1)
+
+    def render_dino(self, weights: Float[Tensor, "*rays S 1"], features: Float[Tensor, "*rays S F"]) -> Float[Tensor, "*rays 128"]:
+        """Each ray's rendered DINO feature, ``render_features(weights, dino(features))`` with the head's last
+        layer applied once per ray: the render is a weighted sum and the layer is linear, so the samples' hidden
+        activations are summed first (equal up to float rounding)."""
+        net = self.dino_net
+        assert net.out_activation is None and not net.skip_connections, "the fold needs a plain MLP with a linear last layer"
+        x = self._dino_features(features)
+        shape = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
+        act = self._inplace_activation(net)
+        for layer in net.layers[:-1]:
+            x = act(layer(x))
+        summed = (weights.transpose(-1, -2) @ x.view(*shape, -1)).squeeze(-2)
+        last = net.layers[-1]
+        return torch.nn.functional.linear(summed, last.weight) + weights.sum(dim=-2) * last.bias
 
     def clip_hidden(self, features: Float[Tensor, "*bs F"], scale_m: float) -> Float[Tensor, "*bs H"]:
         """The CLIP head up to its last layer, every row at the one physical scale ``scale_m`` (a query's case): the
@@ -116,11 +153,19 @@ class LanguageField(nn.Module):
         scale_input = float(scale_m) * SCALE_INPUT_PER_METRE
         if len(layers) == 1:
             return torch.cat([flat, flat.new_full((len(flat), 1), scale_input)], dim=-1).view(*features.shape[:-1], -1)
-        x = self.clip_net.activation(torch.nn.functional.linear(flat, first.weight[:, :num_grid],
-                                                                first.bias + first.weight[:, num_grid] * scale_input))
+        act = self._inplace_activation(self.clip_net)
+        x = act(torch.nn.functional.linear(flat, first.weight[:, :num_grid], first.bias + first.weight[:, num_grid] * scale_input))
         for layer in layers[1:-1]:
-            x = self.clip_net.activation(layer(x))
+            x = act(layer(x))
         return x.view(*features.shape[:-1], -1)
+
+    @staticmethod
+    def _inplace_activation(net: MLP):
+        """The head's activation, in place where nothing records it for a gradient (inference renders: a ReLU over
+        a 65 536 x 128 block then writes no new block)."""
+        if not torch.is_grad_enabled() and isinstance(net.activation, nn.ReLU):
+            return torch.relu_
+        return net.activation
 
     def clip_readout(self, directions: Float[Tensor, "M D"]) -> "ClipReadout":
         """The CLIP head's last layer and unit ``directions`` (a query's positives and negatives) in the few
@@ -217,6 +262,24 @@ def render_clip_head(weights: Float[Tensor, "*rays S 1"], raw: Float[Tensor, "*r
     coef = weights / torch.linalg.vector_norm(raw, dim=-1, keepdim=True).clamp_min(1e-12)
     summed = (coef.transpose(-1, -2) @ raw).squeeze(-2)
     return torch.nn.functional.normalize(summed, dim=-1)
+
+
+def render_clip_through_last_layer(weights: Float[Tensor, "*rays S 1"], hidden: Float[Tensor, "*rays S H"],
+                                   weight: Float[Tensor, "D H"], bias: Float[Tensor, "D"]) -> Float[Tensor, "*rays D"]:
+    """``render_clip_head(weights, hidden @ weight.T + bias)`` without forming any sample's ``D``-wide output.
+
+    The rendered embedding is linear in the samples' outputs once each sample's weight is divided by its output's
+    norm, so ``sum_i c_i (W h_i + b) = W (sum_i c_i h_i) + b sum_i c_i``: the last layer runs on the rays. The norms
+    come from the ``H x H`` Gram matrix, ``|W h + b|^2 = h.(W^T W h + 2 W^T b) + |b|^2``, so the per-sample work is
+    ``H x H`` instead of ``H x D`` (384-512 wide), forward and backward; autograd differentiates it as written.
+    Equal to the per-sample form up to float rounding (about 1e-6; the two are tested against each other)."""
+    gram = weight.T @ weight
+    shift = 2.0 * (weight.T @ bias)
+    squared = (hidden * (hidden @ gram + shift)).sum(dim=-1, keepdim=True) + bias @ bias
+    coef = weights / squared.clamp_min(1e-24).sqrt()  # [*rays, S, 1]
+    summed = (coef.transpose(-1, -2) @ hidden).squeeze(-2)  # [*rays, H]
+    rendered = summed @ weight.T + coef.sum(dim=-2) * bias
+    return torch.nn.functional.normalize(rendered, dim=-1)
 
 
 def render_features(weights: Float[Tensor, "*rays S 1"], values: Float[Tensor, "*rays S C"]) -> Float[Tensor, "*rays C"]:

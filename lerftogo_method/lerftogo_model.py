@@ -47,7 +47,7 @@ from torch import Tensor, nn
 
 from lerftogo_method.dataparser import SCENE_UNITS_PER_METRE
 from lerftogo_method.depth_ranking import depth_ranking_loss
-from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig, render_clip_head, render_features,
+from lerftogo_method.language_field import (LanguageField, LanguageFieldConfig,
                                             top_weight_samples)
 from lerftogo_method.relevancy import (CANONICAL_NEGATIVES, DEFAULT_MAX_SEARCH_POINTS, ScaleSearchResult,
                                        relevancy_from_cosines, subsampled_scale_search)
@@ -444,10 +444,10 @@ class LerfTogoModel(NerfactoModel):
         lf = self.language_field
         assert lf is not None
         feats = lf.grid_features(positions)
-        outputs = {"dino": render_features(weights, lf.dino(feats))}
+        outputs = {"dino": lf.render_dino(weights, feats)}
         if angle is not None:
             scale_m = angle[..., None, :] * dist / self.scene_units_per_metre
-            outputs["clip"] = render_clip_head(weights, lf.clip_head(feats, scale_m))
+            outputs["clip"] = lf.render_clip(weights, feats, scale_m)
         return outputs
 
     def _language_outputs(self, ray_bundle: RayBundle, ray_samples, weights: Tensor) -> Dict[str, Tensor]:
@@ -587,7 +587,7 @@ class LerfTogoModel(NerfactoModel):
             torch.zeros(0, *positions.shape[1:-1], lf.grid_dim, device=self.device)
         out: Dict[str, Tensor] = {}
         if request.dino or request.dino_pca:
-            dino = torch.cat([render_features(wc, lf.dino(fc)) for fc, wc in zip(feats.split(chunk), weights.split(chunk))]) \
+            dino = torch.cat([lf.render_dino(wc, fc) for fc, wc in zip(feats.split(chunk), weights.split(chunk))]) \
                 if len(feats) else torch.zeros(0, lf.config.dino_dim, device=self.device)
             dino_image = image(dino)
             if request.dino:

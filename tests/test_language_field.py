@@ -142,3 +142,41 @@ def test_the_folded_readout_gives_the_cosines_of_the_normalised_and_rendered_hea
     weights = torch.tensor([[[1.0], [0.9]]])
     ref = render_clip_head(weights, e.detach()) @ unit.T
     torch.testing.assert_close(readout.cosines(h, weights), ref, atol=2e-6, rtol=0)
+
+
+@pytest.mark.parametrize("clip_dim,dino_grid,layers", [(64, False, 3), (24, True, 3), (64, False, 1)])
+def test_the_heads_last_layers_on_the_rays_render_what_the_samples_outputs_do_with_the_same_gradients(clip_dim, dino_grid, layers):
+    """Training renders CLIP and DINO with each head's last layer applied once per ray (:meth:`LanguageField.render_clip`,
+    :meth:`LanguageField.render_dino`): the same rendered values and the same gradients on every parameter of the
+    field as forming every sample's output first, for a head of three layers and of one (CLIP's last layer is then
+    its only one), a hidden layer narrower than the output and one wider, with a ray that hit nothing and sample
+    scales that differ along a ray."""
+    torch.manual_seed(0)
+    field = _field(clip_dim=clip_dim, dino_grid=dino_grid, clip_num_layers=layers)
+    with torch.no_grad():
+        field.clip_net.layers[-1].bias.copy_(torch.randn(clip_dim))
+        field.dino_net.layers[-1].bias.copy_(torch.randn(field.config.dino_dim))
+    pos = torch.rand(64, 8, 3) * 2 - 1
+    weights = torch.rand(64, 8, 1) ** 3
+    weights[0] = 0.0
+    scale = 0.02 + 0.2 * torch.rand(64, 8, 1)
+    clip_target, dino_target = torch.randn(64, clip_dim), torch.randn(64, field.config.dino_dim)
+
+    def losses(per_ray: bool):
+        field.zero_grad(set_to_none=True)
+        feats = field.grid_features(pos)
+        if per_ray:
+            clip, dino = field.render_clip(weights, feats, scale), field.render_dino(weights, feats)
+        else:
+            clip, dino = render_clip_head(weights, field.clip_head(feats, scale)), render_features(weights, field.dino(feats))
+        (torch.nn.functional.huber_loss(clip, clip_target, delta=1.25) + ((dino - dino_target) ** 2).mean()).backward()
+        return clip.detach(), dino.detach(), {n: p.grad.clone() for n, p in field.named_parameters() if p.grad is not None}
+
+    clip_ref, dino_ref, grads_ref = losses(per_ray=False)
+    clip, dino, grads = losses(per_ray=True)
+    torch.testing.assert_close(clip, clip_ref, atol=2e-6, rtol=0)
+    torch.testing.assert_close(dino, dino_ref, atol=2e-5, rtol=1e-5)
+    assert clip.shape == (64, clip_dim) and dino.shape == (64, field.config.dino_dim)
+    assert sorted(grads) == sorted(grads_ref) and len(grads) > 4
+    for name, ref in grads_ref.items():
+        torch.testing.assert_close(grads[name], ref, atol=1e-6, rtol=1e-4, msg=lambda m: f"{name}: {m}")
