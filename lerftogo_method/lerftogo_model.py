@@ -228,9 +228,10 @@ class LerfTogoModelConfig(NerfactoModelConfig):
     language_samples_per_ray: int = 8
     """In training, the language field runs on each ray's this many highest-weight samples only (0 = all)."""
     language_tail_cache_mib: float = 1024.0
-    """The language-only tail keeps each training pixel's samples once found, if all pixels' fit in this many
-    MiB (20 bytes a sample: 44 MiB for a 20-frame 160x90 capture); otherwise every tail step renders the frozen
-    geometry again (about 0.7 of a language step's cost instead of 0.3, on 2 cores)."""
+    """The language-only tail keeps each training pixel's samples once found, up to this many MiB (20 bytes a
+    sample: 44 MiB for a 20-frame 160x90 capture, about 7 million pixels in 1 GiB); pixels beyond it are rendered
+    under the frozen geometry at every visit (a rendered ray costs about 0.7 of a language step's, a cached one 0.3,
+    on 2 cores)."""
     viewer_samples_per_ray: Optional[Tuple[int, ...]] = INFERENCE_SAMPLES_PER_RAY
     """Samples per ray of the viewer's renders (its frames and the query box); None: the trained counts. Eval
     images and ``ns-render`` keep the trained counts."""

@@ -233,11 +233,39 @@ def test_frozen_sample_cache_renders_each_pixel_once():
     assert torch.equal(d[:, 0, 0], -torch.tensor([7.0, 1.0, 3.0]))
     with pytest.raises(IndexError):
         cache.lookup(torch.tensor([10]), render(torch.tensor([10])))
-    small = FrozenSampleCache(num_pixels=10, samples_per_ray=2, max_bytes=10 * 2 * 20 - 1)  # one byte short
-    assert not small.enabled
-    small.lookup(first, render(first))
-    small.lookup(first, render(first))
-    assert calls[-2:] == [[3, 7, 3], [3, 7, 3]] and small.rendered == 6
+    none = FrozenSampleCache(num_pixels=10, samples_per_ray=2, max_bytes=2 * 20 - 1)  # not one pixel's worth
+    assert not none.enabled and none.capacity == 0
+    none.lookup(first, render(first))
+    none.lookup(first, render(first))
+    assert calls[-2:] == [[3, 7, 3], [3, 7, 3]] and none.rendered == 6
+
+
+def test_a_cache_smaller_than_the_capture_holds_the_pixels_that_fit_and_renders_the_rest_at_every_visit():
+    from lerftogo_method.language_tail import FrozenSampleCache
+
+    calls = []
+
+    def render(ids_of, offset=0.0):
+        def fn(rows):
+            calls.append(ids_of[rows].tolist())
+            ids = ids_of[rows].float() + offset
+            return ids[:, None, None].expand(-1, 2, 1) * 1.0, ids[:, None, None].expand(-1, 2, 3) + 0.5, -ids[:, None, None].expand(-1, 2, 1)
+        return fn
+
+    cache = FrozenSampleCache(num_pixels=10, samples_per_ray=2, max_bytes=6 * 2 * 20 + 39)  # six pixels and change
+    assert cache.enabled and cache.capacity == 6
+    ids = torch.tensor([8, 2, 5, 9, 2])
+    w, p, d = cache.lookup(ids, render(ids))
+    assert calls == [[8, 2, 5, 9, 2]] and cache.rendered == 5
+    assert torch.equal(w[:, 0, 0], ids.float()) and torch.equal(p[:, 1, 2], ids.float() + 0.5)
+    # the second visit renders only the pixels beyond the capacity, and returns their new render (a new draw)
+    w, p, d = cache.lookup(ids, render(ids, offset=100.0))
+    assert calls[-1] == [8, 9] and cache.rendered == 7
+    assert torch.equal(w[:, 0, 0], torch.tensor([108.0, 2.0, 5.0, 109.0, 2.0]))
+    assert torch.equal(d[:, 1, 0], -torch.tensor([108.0, 2.0, 5.0, 109.0, 2.0]))
+    held = torch.tensor([5, 0])
+    cache.lookup(held, render(held))
+    assert calls[-1] == [0] and cache.rendered == 8
 
 
 @pytest.mark.parametrize("language_rays", [None, 24])
