@@ -272,11 +272,13 @@ def render_clip_through_last_layer(weights: Float[Tensor, "*rays S 1"], hidden: 
     norm, so ``sum_i c_i (W h_i + b) = W (sum_i c_i h_i) + b sum_i c_i``: the last layer runs on the rays. The norms
     come from the ``H x H`` Gram matrix, ``|W h + b|^2 = h.(W^T W h + 2 W^T b) + |b|^2``, so the per-sample work is
     ``H x H`` instead of ``H x D`` (384-512 wide), forward and backward; autograd differentiates it as written.
-    Equal to the per-sample form up to float rounding (about 1e-6; the two are tested against each other)."""
-    gram = weight.T @ weight
-    shift = 2.0 * (weight.T @ bias)
-    squared = (hidden * (hidden @ gram + shift)).sum(dim=-1, keepdim=True) + bias @ bias
-    coef = weights / squared.clamp_min(1e-24).sqrt()  # [*rays, S, 1]
+    Equal to the per-sample form up to float rounding (about 1e-6; the two are tested against each other). The
+    norms are computed in float32 even under CUDA autocast: a sum of squares that nearly cancels (``W h`` close to
+    ``-b``) would lose its digits in half precision."""
+    with torch.autocast(device_type=hidden.device.type, enabled=False):
+        w32, b32, h32 = weight.float(), bias.float(), hidden.float()
+        squared = (h32 * (h32 @ (w32.T @ w32) + 2.0 * (w32.T @ b32))).sum(dim=-1, keepdim=True) + b32 @ b32
+    coef = weights / squared.clamp_min(1e-24).sqrt().to(hidden.dtype)  # [*rays, S, 1]
     summed = (coef.transpose(-1, -2) @ hidden).squeeze(-2)  # [*rays, H]
     rendered = summed @ weight.T + coef.sum(dim=-2) * bias
     return torch.nn.functional.normalize(rendered, dim=-1)
