@@ -13,16 +13,12 @@ embeddings; the two are alternated ``--repeats`` times (median ms, ratio) and th
 
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
 import time
-from pathlib import Path
 from typing import Dict, List
 
 import torch
 
-from robot.files import write_atomic
 
 
 def measure(hidden: int, clip_dim: int, rays: int, samples: int, repeats: int) -> Dict[str, float]:
@@ -63,25 +59,13 @@ def measure(hidden: int, clip_dim: int, rays: int, samples: int, repeats: int) -
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rays", type=int, default=8192)
-    parser.add_argument("--samples", type=int, default=2, help="samples per ray (the scale search reads 2)")
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--output", type=Path, default=None)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    rows = []
-    for hidden in (128, 256):
-        for clip_dim in (384, 512):
-            r = measure(hidden, clip_dim, args.rays, args.samples, args.repeats)
-            rows.append({"hidden": hidden, "clip_dim": clip_dim, **r})
-            print(f"head {hidden:>3} wide, {clip_dim} dims, {args.rays} rays x {args.samples} samples: formed "
-                  f"{r['formed_ms']:.1f} ms, folded {r['folded_ms']:.1f} ms ({r['speedup']:.2f}x), "
-                  f"max |relevancy difference| {r['max_relevancy_difference']:.1e}")
-    if args.output is not None:
-        write_atomic(args.output, json.dumps({"threads": args.threads, "rays": args.rays, "samples": args.samples,
-                                              "repeats": args.repeats, "rows": rows}, indent=2).encode())
+    from benchmarks.head_shapes import run_over_head_shapes
+
+    run_over_head_shapes(
+        __doc__.split("\n\n")[0], measure,
+        lambda r: (f"formed {r['formed_ms']:.1f} ms, folded {r['folded_ms']:.1f} ms ({r['speedup']:.2f}x), "
+                   f"max |relevancy difference| {r['max_relevancy_difference']:.1e}"),
+        rays=8192, samples=2, repeats=7, rays_help="rays", samples_help="samples per ray (the scale search reads 2)")
 
 
 if __name__ == "__main__":

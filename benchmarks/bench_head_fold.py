@@ -14,16 +14,12 @@ renders and of the gradients (relative to the gradient's largest entry) over the
 
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
 import time
-from pathlib import Path
 from typing import Dict, List
 
 import torch
 
-from robot.files import write_atomic
 
 
 def measure(hidden: int, clip_dim: int, rays: int, samples: int, repeats: int) -> Dict[str, float]:
@@ -66,25 +62,15 @@ def measure(hidden: int, clip_dim: int, rays: int, samples: int, repeats: int) -
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rays", type=int, default=1024, help="language rays per step (lerftogo-cpu: 1024)")
-    parser.add_argument("--samples", type=int, default=8, help="samples per ray (language_samples_per_ray: 8)")
-    parser.add_argument("--repeats", type=int, default=15)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--output", type=Path, default=None)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    rows = []
-    for hidden in (128, 256):
-        for clip_dim in (384, 512):
-            r = measure(hidden, clip_dim, args.rays, args.samples, args.repeats)
-            rows.append({"hidden": hidden, "clip_dim": clip_dim, **r})
-            print(f"heads {hidden:>3} wide, {clip_dim} dims, {args.rays} rays x {args.samples} samples: per sample "
-                  f"{r['per_sample_ms']:.1f} ms, per ray {r['per_ray_ms']:.1f} ms ({r['speedup']:.2f}x), max |render "
-                  f"difference| {r['max_render_difference']:.1e}, gradients {r['max_relative_gradient_difference']:.1e}")
-    if args.output is not None:
-        write_atomic(args.output, json.dumps({"threads": args.threads, "rays": args.rays, "samples": args.samples,
-                                              "repeats": args.repeats, "rows": rows}, indent=2).encode())
+    from benchmarks.head_shapes import run_over_head_shapes
+
+    run_over_head_shapes(
+        __doc__.split("\n\n")[0], measure,
+        lambda r: (f"per sample {r['per_sample_ms']:.1f} ms, per ray {r['per_ray_ms']:.1f} ms ({r['speedup']:.2f}x), "
+                   f"max |render difference| {r['max_render_difference']:.1e}, gradients "
+                   f"{r['max_relative_gradient_difference']:.1e}"),
+        rays=1024, samples=8, repeats=15, rays_help="language rays per step (lerftogo-cpu: 1024)",
+        samples_help="samples per ray (language_samples_per_ray: 8)")
 
 
 if __name__ == "__main__":
