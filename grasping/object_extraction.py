@@ -3,8 +3,9 @@
 1. Render a top-down view; the foreground is a threshold on the first principal component of its DINO
    features, oriented so that the table is background (:func:`grasping.foreground.foreground_mask`).
 2. Query the object phrase at the surface points of the foreground pixels (so the scale search sees the
-   foreground only); the most relevant one is the 3D seed point. Only pixels with a single depth
-   (:func:`single_depth`) are queried: a hazy pixel's point may float above the object it shows.
+   foreground only); the most relevant one, averaged over the scales at which the query is present
+   (:func:`seed_search`), is the 3D seed point. Only pixels with a single depth (:func:`single_depth`) are
+   queried: a hazy pixel's point may float above the object it shows.
 3. Render an object-centric point cloud from ``orbit_views`` cameras spaced over +-``orbit_half_span_deg``
    about the vertical axis through the seed (colour, depth and DINO per point).
 4. Flood-fill from the seed over that cloud, adding neighbours within ``flood_fill.radius`` whose
@@ -46,8 +47,8 @@ from grasping.scene import MAX_DEPTH_SPREAD, GraspScene, PointRelevancy, SceneVi
 from grasping.thin_parts import TableAppearance, ThinPartCompletionConfig
 from grasping.view_normals import view_normals
 
-__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "competing_phrases", "confirmed_pixels",
-           "extract_objects", "orbit_cameras", "seed_search", "single_depth", "top_down_camera"]
+__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "SeedSearch", "competing_phrases", "confirmed_pixels",
+           "extract_objects", "log_scale_weights", "orbit_cameras", "seed_search", "single_depth", "top_down_camera"]
 
 
 class ObjectNotFoundError(RuntimeError):
@@ -115,6 +116,7 @@ class ExtractedObject:
     dino: Float[np.ndarray, "M C"]
     seed: Float[np.ndarray, "3"]
     seed_relevancy: float
+    """The seed's relevancy averaged over the present scales (:attr:`SeedSearch.relevancy`)."""
     scale: float
     """Scale (m) the object query chose on the foreground."""
     instance_rank: int
@@ -172,11 +174,39 @@ def competing_phrases(phrase: str, object_names: Sequence[str]) -> List[str]:
     return [n for n in dict.fromkeys(object_names) if n.strip() and not words <= _words(n)]
 
 
+@dataclass
+class SeedSearch:
+    """The object query over the top-down foreground's points: where the seed goes, and the scale search's choice."""
+
+    relevancy: Float[np.ndarray, "N"]
+    """Each point's relevancy averaged over ``seed_scales`` (log-scale weights): what the seed maximises
+    (:func:`seed_search`)."""
+    scale: float
+    """The scale (m) LERF's search chose (its maximum activation)."""
+    activation: float
+    """The best relevancy at that scale."""
+    seed_scales: Tuple[float, ...]
+    """The scales ``relevancy`` averages: those at which the query reaches the relevancy floor somewhere on the
+    foreground, or the chosen one alone when the identity test refused the seed of their average."""
+
+
 def seed_search(scene: GraspScene, points: Float[np.ndarray, "N 3"], phrase: str,
-                config: ObjectExtractionConfig) -> PointRelevancy:
+                config: ObjectExtractionConfig) -> SeedSearch:
     """The phrase's relevancy over the top-down foreground's surface points (the scale search sees them only:
     the restriction of a masked search over a rendered relevancy image, at a fifth of the cost), or
     :class:`ObjectNotFoundError` when the object is absent.
+
+    The seed is the point most relevant on average over every scale at which the query is present on the foreground
+    (its best relevancy there reaches the floor; each scale weighted by its share of the log-scale axis,
+    :func:`log_scale_weights`), not at the one scale LERF's search chose. An object phrase saturates at a part's
+    scale too, so the chosen scale is often the smallest, where a trained field reads parts and its maximum can sit
+    on a part unlike the rest of the object: on the cpu-fast Kitchen NeRF "dust brush" chose 1 cm and peaked on the
+    bristles 2 mm above the table, whose DINO the fill cannot leave (a 60-point mask); averaged over its 20 present
+    scales the seed is on the brush's back and the mask holds the brush (730 points). The coarse scales blend a
+    neighbour into the embedding, and a neighbour of the same kind raises the phrase: on the ground-truth Kitchen the
+    average put "dish scrub brush"'s seed at the end that touches the dust brush, where "dust brush" fits better. So
+    where the scene knows its objects, a seed the identity test below refuses gives way to the chosen scale's best
+    point, and the query is absent only when that one is refused too.
 
     Absent means either of:
 
@@ -197,33 +227,69 @@ def seed_search(scene: GraspScene, points: Float[np.ndarray, "N 3"], phrase: str
     if search.activation < floor:
         raise ObjectNotFoundError(f"nothing in {scene.name!r} is relevant to {phrase!r} (best foreground relevancy "
                                   f"{search.activation:.2f} < {floor:.2f})")
+    scales = np.asarray(config.scales or scene.query_scales, dtype=np.float64)
+    present = _present_scales(np.asarray(search.per_scale_activation), floor, scales, search.scale)
+    weights = log_scale_weights(scales)[np.isin(scales, present)]
+    table = scene.per_scale_relevancy(points, [phrase], [float(s) for s in present])[phrase]
+    candidates = [(table @ (weights / weights.sum()), tuple(float(s) for s in present)),
+                  (np.asarray(search.relevancy, dtype=np.float64), (float(search.scale),))]
     rivals = competing_phrases(phrase, scene.object_names())
-    if rivals:
-        pts = np.asarray(points).reshape(-1, 3)
-        seed = pts[int(np.argmax(search.relevancy))]
-        # the seed's neighbourhood at the chosen scale (a ball of half the scale: the object the seed is on), one
-        # scale for every phrase: the same embeddings are read. A single point is not enough on a trained field,
-        # whose embeddings blur between neighbouring objects (0.998 vs 0.997 at one point of a 600-step model).
-        near = pts[np.linalg.norm(pts - seed, axis=1) <= search.scale / 2]
-        # Identity over every scale at which the query is present there (relevancy at the floor or above), not at
-        # the chosen one alone: an object phrase saturates (0.98) at a part's scale too, where a trained field reads
-        # the part and two similar phrases differ by noise ("shiny black spoon" 0.979, "black matte spoon" 0.982 on
-        # the shiny spoon's bowl at 1 cm, its own phrase ahead at 4-8 cm). Scales where the query is absent are the
-        # neighbours' context (at 13-30 cm "bread knife" reads higher than "steak knife" on the steak knife).
-        scales = np.asarray(config.scales or scene.query_scales, dtype=np.float64)
-        per_scale = {p: table.mean(axis=0) for p, table in
-                     scene.per_scale_relevancy(near, [phrase, *rivals], [float(s) for s in scales]).items()}
-        present = per_scale[phrase] >= floor
-        if not present.any():
-            present = scales == search.scale
-        around = {p: float(v[present].mean()) for p, v in per_scale.items()}
-        best = max(rivals, key=lambda p: around[p])
-        if around[best] > around[phrase]:
-            raise ObjectNotFoundError(
-                f"{phrase!r} is not in {scene.name!r}: around its most relevant point the scene's {best!r} fits better "
-                f"(mean relevancy {around[best]:.3f} > {around[phrase]:.3f} within {search.scale * 50:.0f} cm, over the "
-                f"{int(present.sum())} scales at which the query reaches {floor:.2f})")
-    return search
+    refusal = None
+    for relevancy, seed_scales in candidates:
+        refusal = _rival_claim(scene, points, int(np.argmax(relevancy)), phrase, rivals, search.scale, scales, floor)
+        if refusal is None:
+            return SeedSearch(relevancy=relevancy, scale=float(search.scale), activation=float(search.activation),
+                              seed_scales=seed_scales)
+    raise ObjectNotFoundError(refusal)
+
+
+def _rival_claim(scene: GraspScene, points: Float[np.ndarray, "N 3"], seed: int, phrase: str, rivals: Sequence[str],
+                 scale: float, scales: Float[np.ndarray, "S"], floor: float) -> Optional[str]:
+    """Why another of the scene's objects fits better than ``phrase`` around point ``seed``, or None when none does."""
+    if not rivals:
+        return None
+    pts = np.asarray(points).reshape(-1, 3)
+    # the seed's neighbourhood at the chosen scale (a ball of half the scale: the object the seed is on), one
+    # scale for every phrase: the same embeddings are read. A single point is not enough on a trained field,
+    # whose embeddings blur between neighbouring objects (0.998 vs 0.997 at one point of a 600-step model).
+    near = pts[np.linalg.norm(pts - pts[seed], axis=1) <= scale / 2]
+    # Identity over every scale at which the query is present there (relevancy at the floor or above), not at
+    # the chosen one alone: an object phrase saturates (0.98) at a part's scale too, where a trained field reads
+    # the part and two similar phrases differ by noise ("shiny black spoon" 0.979, "black matte spoon" 0.982 on
+    # the shiny spoon's bowl at 1 cm, its own phrase ahead at 4-8 cm). Scales where the query is absent are the
+    # neighbours' context (at 13-30 cm "bread knife" reads higher than "steak knife" on the steak knife).
+    per_scale = {p: t.mean(axis=0) for p, t in
+                 scene.per_scale_relevancy(near, [phrase, *rivals], [float(s) for s in scales]).items()}
+    present_here = np.isin(scales, _present_scales(per_scale[phrase], floor, scales, scale))
+    around = {p: float(v[present_here].mean()) for p, v in per_scale.items()}
+    best = max(rivals, key=lambda p: around[p])
+    if around[best] <= around[phrase]:
+        return None
+    return (f"{phrase!r} is not in {scene.name!r}: around its most relevant point the scene's {best!r} fits better "
+            f"(mean relevancy {around[best]:.3f} > {around[phrase]:.3f} within {scale * 50:.0f} cm, over the "
+            f"{int(present_here.sum())} scales at which the query reaches {floor:.2f})")
+
+
+def log_scale_weights(scales: Float[np.ndarray, "S"]) -> Float[np.ndarray, "S"]:
+    """Each scale's share of the log-scale axis (half the log distance between its neighbours; one scale: 1), so that
+    an average over a grid of scales gives every octave the same say: on a trained model's linear 1-30 cm grid a plain
+    mean would give the scales above 10 cm, where neighbours blend into the embedding, 20 of the 30 votes."""
+    s = np.asarray(scales, dtype=np.float64)
+    if len(s) < 2:
+        return np.ones(len(s))
+    order = np.argsort(s)
+    logs = np.log(s[order])
+    padded = np.concatenate([logs[:1], logs, logs[-1:]])
+    weights = np.empty(len(s))
+    weights[order] = (padded[2:] - padded[:-2]) / 2
+    return weights
+
+
+def _present_scales(best: Float[np.ndarray, "S"], floor: float, scales: Float[np.ndarray, "S"],
+                    chosen: float) -> Float[np.ndarray, "P"]:
+    """The scales whose ``best`` relevancy reaches ``floor`` (the query is present there), or the chosen one alone."""
+    present = np.asarray(best) >= floor
+    return scales[present] if present.any() else scales[np.isclose(scales, chosen)]
 
 
 def single_depth(view: SceneView) -> Bool[np.ndarray, "H W"]:

@@ -157,6 +157,47 @@ def test_absent_object_fails_with_a_clear_message(gt_scenes):
         extract_objects(scene, "lollipop")
 
 
+def test_the_seed_is_the_point_most_relevant_over_the_scales_at_which_the_query_is_present():
+    """The scale search chooses the smallest scale, where the phrase saturates on a part (a trained field's dust brush
+    at 1 cm: its bristles); the seed is where the phrase is most relevant over every scale at which it is present, so
+    it lands on the body the part belongs to, and a scale at which the phrase is absent everywhere does not vote."""
+    from grasping.object_extraction import ObjectExtractionConfig, seed_search
+
+    points = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]])  # bristles, the brush's back, the table beside it
+    scales = (0.01, 0.04, 0.08, 0.3)
+    scores = {"dust brush": [[0.70, 0.25, 0.20, 0.05], [0.66, 0.50, 0.45, 0.05], [0.30, 0.30, 0.30, 0.10]]}
+    found = seed_search(_PhraseScene(scores, [], query_scales=scales), points, "dust brush", ObjectExtractionConfig())
+    assert found.scale == 0.01 and found.activation == pytest.approx(1 / (1 + np.exp(-7.0)))
+    assert found.seed_scales == (0.01, 0.04, 0.08)  # at 0.3 the best is sigmoid(1) = 0.73 < the 0.8 floor
+    assert int(np.argmax(found.relevancy)) == 1
+    # each scale weighted by half the log distance between its neighbours on the grid (0.3 is one of them)
+    weights = np.array([np.log(4.0), np.log(8.0), np.log(7.5)]) / 2
+    per_scale = 1 / (1 + np.exp(-10 * np.asarray(scores["dust brush"])[:, :3]))
+    assert found.relevancy == pytest.approx(per_scale @ weights / weights.sum())
+    # one scale searched: the seed is the best point at it, as LERF's query has it
+    assert int(np.argmax(seed_search(_PhraseScene(scores, [], query_scales=scales), points, "dust brush",
+                                     ObjectExtractionConfig(scales=(0.01,))).relevancy)) == 0
+
+
+def test_a_seed_another_object_claims_gives_way_to_the_chosen_scales_best_point():
+    """Averaged over the scales, the phrase peaks where a neighbour of the same kind blends in (the ground-truth
+    Kitchen's dish scrub brush at the end touching the dust brush), and there the neighbour's own phrase fits better;
+    the seed is then the chosen scale's best point, on the queried object, and the query is not refused."""
+    from grasping.object_extraction import ObjectExtractionConfig, seed_search
+
+    points = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]])  # dish brush, its end at the dust brush, the dust brush
+    scales = (0.01, 0.04, 0.08)
+    scores = {"dish scrub brush": [[0.70, 0.40, 0.30], [0.68, 0.60, 0.60], [0.30, 0.50, 0.50]],
+              "dust brush": [[0.20, 0.20, 0.20], [0.75, 0.70, 0.70], [0.80, 0.80, 0.80]]}
+    scene = _PhraseScene(scores, list(scores), query_scales=scales)
+    found = seed_search(scene, points, "dish scrub brush", ObjectExtractionConfig())
+    assert int(np.argmax(found.relevancy)) == 0 and found.seed_scales == (0.01,)
+    assert found.relevancy == pytest.approx(1 / (1 + np.exp(-10 * np.asarray(scores["dish scrub brush"])[:, 0])))
+    # without known objects nothing claims the averaged seed
+    assert int(np.argmax(seed_search(_PhraseScene(scores, [], query_scales=scales), points, "dish scrub brush",
+                                     ObjectExtractionConfig()).relevancy)) == 1
+
+
 class _HazeOver:
     """A ground-truth scene with a trained NeRF's haze over one object: on every other pixel of that object a render
     shows a point ``lift`` metres above the surface, with its ray's weight spread over ``lift``, and the object's phrase
