@@ -1,4 +1,4 @@
-"""``lerftogo-demo``: the whole pipeline on one shipped scene, on a CPU, in about four minutes.
+"""``lerftogo-demo``: the whole pipeline on one shipped scene, on a CPU, in about five minutes.
 
 simulated capture of the scene -> ``cpu-fast`` ``lerftogo`` training (oracle features) -> the query on the
 trained NeRF (object extraction, part query, grasps) -> best feasible grasp (UR5 motion planner) ->

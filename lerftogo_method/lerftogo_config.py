@@ -90,7 +90,7 @@ def lerftogo_paper_config() -> LerfTogoTrainerConfig:
 
 
 def lerftogo_cpu_config() -> LerfTogoTrainerConfig:
-    geometry_steps, steps = 600, 1600  # then 1 000 language-only steps on the frozen geometry (schedule.py)
+    geometry_steps, steps = 600, 2400  # then 1 800 language-only steps on the frozen geometry (schedule.py)
     return LerfTogoTrainerConfig(
         method_name="lerftogo-cpu",
         steps_per_eval_batch=200,

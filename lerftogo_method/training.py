@@ -7,7 +7,7 @@ and leave nerfstudio's global event writers clean for the next run.
 Profiles:
 
 * ``cpu-fast`` — ``lerftogo-cpu`` (oracle depth prior; ``oracle-clip`` + ``oracle-dino`` unless told
-  otherwise) with 1 600 steps of 1024 rays, the last 1 000 training the language field alone on the frozen
+  otherwise) with 2 400 steps of 1024 rays, the last 1 800 training the language field alone on the frozen
   geometry: what this project's 2-core machines can afford.
 * ``paper`` — ``lerftogo`` (OpenCLIP ViT-B/16 + DINO ViT-S/8, ZoeDepth, 2k steps of 4096 rays): a GPU
   job that needs the pretrained weights.
@@ -50,7 +50,7 @@ class TrainingRequest:
     """Step at which the language field starts (the profile's schedule otherwise)."""
     geometry_steps: Optional[int] = None
     """Steps that train geometry before the language-only tail (the profile's otherwise; ``cpu-fast``: 600 of
-    1 600). A value at or past the step count trains geometry to the end."""
+    2 400). A value at or past the step count trains geometry to the end."""
     device: Optional[str] = None
     """``cpu`` or ``cuda`` (nerfstudio's ``--machine.device-type``); the profile's default otherwise."""
     experiment_name: Optional[str] = None
