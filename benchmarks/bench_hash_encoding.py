@@ -15,7 +15,7 @@ Rows:
   ``git show <commit>:lerftogo_method/hash_encoding.py > old.py``), for a before/after in one run;
 * ``--compile``: ``torch.compile`` of ours, with its one-off warm-up time reported separately;
 * ``memory floor``: what any implementation with one gather and one scatter must do with our corner rows,
-  i.e. one ``index_select`` of the corner rows, one ``index_add_`` of as many values and zeroing a
+  i.e. one ``index_select`` of the corner rows, one ``scatter_add_`` of as many values (faster than ``index_add_`` on CPU) and zeroing a
   table-sized gradient (index maths, blending and the output are left out).
 """
 
@@ -92,7 +92,7 @@ def _floor_step(index: torch.Tensor, rows: int, features: int, device: torch.dev
         _sync(device)
         start = time.perf_counter()
         table.index_select(0, index)
-        grad.zero_().index_add_(0, index, values)
+        grad.zero_().scatter_add_(0, index, values)
         _sync(device)
         return (time.perf_counter() - start) * 1e3
 

@@ -6,12 +6,13 @@ Here one autograd ``Function`` does the least memory traffic eager torch allows:
 
 * rows of two features are complex numbers, so the gather, the blend and the scatter move one scalar
   per corner (no broadcasting over a trailing axis of size two);
-* on CPU the points go through in chunks sized so that every temporary stays in the L2 cache and is
-  recycled by the allocator (fresh multi-MiB temporaries cost page faults); on CUDA in one chunk;
+* on CPU the points go through in chunks of a few MiB of temporaries, which the allocator recycles
+  (fresh multi-MiB temporaries cost page faults); on CUDA in one chunk;
 * per chunk: the eight corner rows of every level from per-axis terms (int32 where it fits), one gather,
   and the trilinear blend as three lerps (z, then y, then x) instead of eight weighted products;
 * the corner rows and per-axis fractions are saved, so the backward only splits the incoming gradient
-  axis by axis into the eight corner shares and scatters them with one ``index_add_`` per chunk into a
+  axis by axis into the eight corner shares and scatters them with one ``scatter_add_`` per chunk (on
+  CPU ~1.5x faster than ``index_add_``, which gives the same sums in the same order) into a
   single table gradient, whose memory is recycled across steps on CPU (:class:`TableGradStorage`);
 * the gradient w.r.t. the positions is computed analytically, and only when the positions require grad.
 
@@ -96,10 +97,12 @@ def make_level_params(resolutions: list[int], log2_hashmap_size: int) -> Tuple[I
     return torch.tensor(rows, dtype=torch.int32 if small else torch.int64), num_dense
 
 
-#: On CPU, points are processed in chunks of about this many corner entries (levels x 8 x points), so
-#: that every temporary (~2 MiB of complex64) stays in the L2 cache and is recycled by the allocator
-#: instead of being page-faulted in afresh; on CUDA one chunk holds everything.
-CPU_CHUNK_CORNERS = 1 << 18
+#: On CPU, points are processed in chunks of about this many corner entries (levels x 8 x points): the
+#: temporaries (~8 MiB of complex64) are recycled by the allocator instead of being page-faulted in
+#: afresh, and fewer chunks cost less per-op overhead. Measured on a 2-core EPYC (1 MiB L2 per core,
+#: 32 MiB L3): 2^20 beat 2^18 (L2-sized temporaries) by ~10 % both in the lerftogo-cpu geometry step and
+#: at 4 096 / 65 536 points in ``benchmarks/bench_hash_encoding.py``. On CUDA one chunk holds everything.
+CPU_CHUNK_CORNERS = 1 << 20
 
 
 def _chunk_points(n: int, num_levels: int, device: torch.device) -> int:
@@ -111,7 +114,7 @@ def _chunk_points(n: int, num_levels: int, device: torch.device) -> int:
 def _use_complex(table: Tensor) -> bool:
     """Whether rows of two features are handled as one complex number (fp32/fp64 on CPU or CUDA).
 
-    A row then is a scalar element: the gather, the trilinear blend and the ``index_add_`` need no
+    A row then is a scalar element: the gather, the trilinear blend and the ``scatter_add_`` need no
     broadcasting over a trailing feature axis of size two (several times slower on CPU), and complex
     arithmetic on such rows is exactly the per-feature real arithmetic used here (sums, and products
     with real weights, carried as complex numbers with zero imaginary part).
@@ -365,7 +368,7 @@ class _HashGridFunction(torch.autograd.Function):
             if grad_table is not None:
                 contrib = _corner_grads(g, w)  # [L, 2, 2, 2, m, *f]
                 if rows.complex:
-                    grad_table.index_add_(0, index, contrib.view(-1))
+                    grad_table.scatter_add_(0, index, contrib.view(-1))
                 else:
                     flat = index.view(-1, 1).to(torch.int64) * num_features
                     flat = flat + torch.arange(num_features, device=flat.device)
