@@ -15,8 +15,8 @@ Rows:
   ``git show <commit>:lerftogo_method/hash_encoding.py > old.py``), for a before/after in one run;
 * ``--compile``: ``torch.compile`` of ours, with its one-off warm-up time reported separately;
 * ``memory floor``: what any implementation with one gather and one scatter must do with our corner rows,
-  i.e. one ``index_select`` of the corner rows, one ``scatter_add_`` of as many values (faster than ``index_add_`` on CPU) and zeroing a
-  table-sized gradient (index maths, blending and the output are left out).
+  i.e. one ``index_select`` of the corner rows, one ``scatter_add_`` of as many values (faster than
+  ``index_add_`` on CPU) and zeroing a table-sized gradient (index maths, blending and the output are left out).
 """
 
 from __future__ import annotations
