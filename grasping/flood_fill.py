@@ -32,12 +32,13 @@ from dataclasses import dataclass, field
 from typing import Callable, List, Literal, Optional, Sequence, Union
 
 import numpy as np
-from jaxtyping import Float, Int
+from jaxtyping import Bool, Float, Int
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-__all__ = ["FloodFill", "FloodFillConfig", "flood_fill", "flood_fill_instances", "seeded_components"]
+__all__ = ["FloodFill", "FloodFillConfig", "flood_fill", "flood_fill_instances", "radius_components",
+           "seeded_components"]
 
 Projection = Callable[[np.ndarray], np.ndarray]
 Seed = Union[int, np.integer, Sequence[float], np.ndarray]
@@ -125,19 +126,27 @@ class FloodFill:
         near = self.tree.query_ball_point(self.points[seed], r)
         return np.median(self.features[near], axis=0) if len(near) else self.features[seed]
 
+    def matches(self, features: Float[np.ndarray, "N K"], reference: np.ndarray,
+                competitors: Optional[np.ndarray] = None) -> Bool[np.ndarray, "N"]:
+        """The fill's feature test on any projected ``features`` (the cloud's, or another view's pixels): distance to
+        ``reference`` below the threshold and, given ``competitors``, nearer to it than to every competitor."""
+        features = np.asarray(features, dtype=np.float32).reshape(len(features), -1)
+        d = features - np.asarray(reference, dtype=np.float32).reshape(-1)
+        dist2 = np.einsum("nk,nk->n", d, d) if d.shape[1] > 1 else d[:, 0] ** 2
+        ok = dist2 < self.threshold**2
+        if competitors is not None and len(competitors):
+            comp = np.asarray(competitors, dtype=np.float32).reshape(len(competitors), -1)
+            d_comp = ((features[:, None, :] - comp[None]) ** 2).sum(axis=2).min(axis=1)
+            ok &= dist2 < d_comp
+        return ok
+
     def eligible(self, seed: int, reference: Optional[np.ndarray] = None,
                  competitors: Optional[np.ndarray] = None) -> np.ndarray:
         """Indices whose feature distance to the reference (default :meth:`reference_feature`) is below the
         threshold (and within max_distance), and, given ``competitors`` (K, projected features of what else is in
         the scene: the table, other objects), nearer to the reference than to every competitor."""
-        ref = self.reference_feature(seed) if reference is None else np.asarray(reference, dtype=np.float32).reshape(-1)
-        d = self.features - ref
-        dist2 = np.einsum("nk,nk->n", d, d) if d.shape[1] > 1 else d[:, 0] ** 2
-        ok = dist2 < self.threshold**2
-        if competitors is not None and len(competitors):
-            comp = np.asarray(competitors, dtype=np.float32).reshape(len(competitors), -1)
-            d_comp = ((self.features[:, None, :] - comp[None]) ** 2).sum(axis=2).min(axis=1)
-            ok &= dist2 < d_comp
+        ref = self.reference_feature(seed) if reference is None else reference
+        ok = self.matches(self.features, ref, competitors)
         if self.config.max_distance is not None:
             r = self.points - self.points[seed]
             ok &= np.einsum("nk,nk->n", r, r) <= self.config.max_distance**2
@@ -145,19 +154,23 @@ class FloodFill:
         return np.flatnonzero(ok)
 
     def fill(self, seed: Seed, reference: Optional[np.ndarray] = None,
-             competitors: Optional[np.ndarray] = None) -> Int[np.ndarray, "M"]:
+             competitors: Optional[np.ndarray] = None,
+             starts: Optional[Int[np.ndarray, "T"]] = None) -> Int[np.ndarray, "M"]:
         """Sorted indices of the points reached from ``seed`` (an index or a 3D position).
 
         ``reference`` is the *projected* feature to compare with (default: the median around the seed);
         ``competitors`` are features a point must be farther from (see :meth:`eligible`). The fill starts from
         every eligible point within ``seed_feature_radius`` of the seed, not from the single nearest point: on a
-        noisy cloud that one may be an isolated rim point."""
+        noisy cloud that one may be an isolated rim point. ``starts`` (cloud indices) are further points to fill from,
+        those of them that pass the test (:func:`grasping.object_extraction.plan_fill` gives them)."""
         s = self.seed_index(seed)
         cand = self.eligible(s, reference, competitors)
-        starts = {s}
+        begin = {s}
         if self.config.seed_feature_radius > 0:
-            starts.update(self.tree.query_ball_point(self.points[s], self.config.seed_feature_radius))
-        starts_arr = np.array(sorted(starts), dtype=np.int64)
+            begin.update(self.tree.query_ball_point(self.points[s], self.config.seed_feature_radius))
+        if starts is not None:
+            begin.update(int(i) for i in np.asarray(starts).reshape(-1))
+        starts_arr = np.array(sorted(begin), dtype=np.int64)
         local = np.searchsorted(cand, starts_arr)
         local = local[(local < len(cand)) & (cand[np.minimum(local, len(cand) - 1)] == starts_arr)]
         sub = self.points[cand]
@@ -180,12 +193,16 @@ def seeded_components(points: Float[np.ndarray, "N 3"], seeds: Int[np.ndarray, "
     seeds = np.atleast_1d(np.asarray(seeds, dtype=np.int64))
     if n == 1:
         return np.zeros(1, dtype=np.int64)
-    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
-    if len(pairs) == 0:
-        return np.unique(seeds)
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
-    _, labels = connected_components(graph, directed=False)
+    labels = radius_components(points, radius)
     return np.flatnonzero(np.isin(labels, labels[seeds]))
+
+
+def radius_components(points: Float[np.ndarray, "N 3"], radius: float) -> Int[np.ndarray, "N"]:
+    """Component label (0, 1, ...) of each point in the graph joining points at most ``radius`` apart."""
+    n = len(points)
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray") if n > 1 else np.zeros((0, 2), np.int64)
+    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
+    return connected_components(graph, directed=False)[1]
 
 
 def _component_frontier(points: np.ndarray, seeds: np.ndarray, radius: float) -> np.ndarray:

@@ -14,7 +14,10 @@
    the other foreground regions that look clearly different from the seed's. A fixed distance either cuts an
    object's parts off (a flower's stem, a glass's stem and base: DINO tells parts apart too) or lets the fill
    leak into a neighbour; "more like this object than like anything else here" does neither.
-5. Add the thin parts the fill missed because a trained field's DINO blurred them into the table
+5. Bridge the gaps a trained field leaves in that cloud: the same rule run on the top-down view's pixels
+   (:func:`plan_fill`, across its haze) starts the fill from further points, and of what they reach only the pieces
+   the phrase describes join (:func:`own_pieces`).
+6. Add the thin parts the fill missed because a trained field's DINO blurred them into the table
    (:mod:`grasping.thin_parts`): the cloud's points that are not the table by height, colour or DINO and
    join the mask, unless their DINO says they are another object.
 
@@ -31,24 +34,25 @@ import math
 import re
 import time
 from dataclasses import dataclass, field, replace
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from jaxtyping import Bool, Float, Int
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from grasping.flood_fill import FloodFillConfig
+from grasping.flood_fill import FloodFill, FloodFillConfig, radius_components, seeded_components
 from grasping.foreground import ForegroundConfig, ForegroundProjection, foreground_mask
 from robot.hardware.camera import CameraIntrinsics
 from robot.hardware.transforms import look_at_opencv
 from grasping.point_cloud import voxel_downsample
-from grasping.scene import MAX_DEPTH_SPREAD, GraspScene, PointRelevancy, SceneView, VirtualCamera
+from grasping.scene import MAX_DEPTH_SPREAD, RELEVANCY_EVEN, GraspScene, PointRelevancy, SceneView, VirtualCamera
 from grasping.thin_parts import TableAppearance, ThinPartCompletionConfig
 from grasping.view_normals import view_normals
 
-__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "SeedSearch", "competing_phrases", "confirmed_pixels",
-           "extract_objects", "log_scale_weights", "orbit_cameras", "seed_search", "single_depth", "top_down_camera"]
+__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "SeedSearch", "competing_phrases",
+           "confirmed_pixels", "extract_objects", "log_scale_weights", "orbit_cameras", "own_pieces", "plan_fill",
+           "seed_search", "single_depth", "top_down_camera"]
 
 
 class ObjectNotFoundError(RuntimeError):
@@ -104,6 +108,9 @@ class ObjectExtractionConfig:
     thin_parts: ThinPartCompletionConfig = field(default_factory=ThinPartCompletionConfig)
     """After the fill: the non-table points joined to the mask (a trained field's DINO blurs thin parts into the
     table; :mod:`grasping.thin_parts`)."""
+    plan_fill: bool = True
+    """Start the fill over the cloud also from the points of the seed's region in the top-down view (:func:`plan_fill`):
+    a gap in a trained field's surface then does not cut an object in two."""
 
 
 @dataclass
@@ -391,6 +398,73 @@ def object_centric_cloud(scene: GraspScene, seed: np.ndarray, config: ObjectExtr
     return points, colors.astype(np.float32), dino.astype(np.float32), normals
 
 
+def plan_fill(fill: FloodFill, view: SceneView, pix: int, reference: Float[np.ndarray, "K"],
+              competitors: Float[np.ndarray, "C K"], project: Callable[[np.ndarray], np.ndarray],
+              config: ObjectExtractionConfig) -> Bool[np.ndarray, "H W"]:
+    """The fill's rule run on the top-down view itself: the pixels that pass the fill's feature test (``fill``'s
+    :meth:`~grasping.flood_fill.FloodFill.matches`), joined to the seed pixel ``pix`` by steps of at most the fill's
+    radius in plan (on the table plane), with or without a single depth.
+
+    A trained field renders a step in height (a knife's handle above its blade, a brush's back above its bristles) as
+    haze: the step's pixels have no single depth in any view, so the object-centric cloud has a gap there wider than
+    the fill's radius, and a fill over the cloud alone stops at the step (on a cpu-fast Knives NeRF the bread knife's
+    handle was 12 mm or more from the blade's cloud points, with a 14 mm band of haze between them in the top-down
+    view; on a Kitchen NeRF the dust brush's seed sat on a seven-point island). A hazy pixel's depth is no surface, but
+    its DINO still says what it shows, and in plan the two sides of the step are a pixel or two apart. The fill over
+    the cloud then starts from every point of this region too (:func:`extract_objects`): it only bridges a gap in the
+    rendered surface, the feature test that keeps objects apart is the same."""
+    h, w = view.valid.shape
+    rows, cols = np.divmod(np.arange(h * w), w)
+    plan = np.stack([cols, rows, np.zeros_like(cols)], axis=1).astype(np.float64) * config.top_down_pixel_size
+    near = np.linalg.norm(plan - plan[pix], axis=1) <= config.object_crop_radius
+    nodes = np.flatnonzero(view.valid.ravel() & near)
+    ok = fill.matches(project(view.dino.reshape(h * w, -1)[nodes]), reference, competitors)
+    ok |= nodes == pix
+    nodes = nodes[ok]
+    out = np.zeros(h * w, dtype=bool)
+    if len(nodes):
+        out[nodes[seeded_components(plan[nodes], np.flatnonzero(nodes == pix), fill.config.radius)]] = True
+    return out.reshape(h, w)
+
+
+def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[np.ndarray, "E"], phrase: str,
+               search: SeedSearch, radius: float, config: ObjectExtractionConfig,
+               max_points: int = 256) -> Int[np.ndarray, "A"]:
+    """Of the cloud points ``extra`` that the fill reached only through the top-down region (:func:`plan_fill`), those
+    in pieces (``radius``-connected components) that the phrase describes: the piece's mean relevancy, averaged over
+    the seed's scales as the seed's own is, is above :data:`grasping.scene.RELEVANCY_EVEN`, and, where the scene
+    knows its objects, no other object's phrase (:func:`competing_phrases`) scores higher there.
+
+    A bridge over haze is a bridge over the feature test's blind spot too: a trained field renders haze between two
+    objects that stand close, and their DINO may be alike. On a cpu-fast Kitchen NeRF the dish scrub brush's top-down
+    region reached the dust brush beside it (its DINO 0.78 from the seed's, under the cap of 1.25); there the dust
+    brush piece scored 0.30 for "dish scrub brush" and 0.72 for "dust brush", while the bread knife's handle, bridged
+    to its blade, scored 0.77 for "bread knife" (the steak knife 0.56). ``max_points`` evenly spaced points of a piece
+    stand for it."""
+    extra = np.asarray(extra, dtype=np.int64)
+    if not len(extra):
+        return extra
+    labels = radius_components(np.asarray(points)[extra], radius)
+    rivals = competing_phrases(phrase, scene.object_names())
+    grid = np.asarray(config.scales or scene.query_scales, dtype=np.float64)
+    weights = log_scale_weights(grid)[np.isin(grid, search.seed_scales)]
+    weights = weights / weights.sum()
+    samples = [np.flatnonzero(labels == c) for c in range(int(labels.max()) + 1)]
+    samples = [m[np.linspace(0, len(m) - 1, min(len(m), max_points)).astype(np.int64)] for m in samples]
+    flat = np.concatenate(samples)
+    table = scene.per_scale_relevancy(np.asarray(points)[extra[flat]], [phrase, *rivals], list(search.seed_scales))
+    score = {p: t @ weights for p, t in table.items()}
+    keep = np.zeros(len(extra), dtype=bool)
+    start = 0
+    for c, sample in enumerate(samples):
+        part = slice(start, start + len(sample))
+        start += len(sample)
+        own = float(score[phrase][part].mean())
+        if own > RELEVANCY_EVEN and all(own >= float(score[r][part].mean()) for r in rivals):
+            keep[labels == c] = True
+    return extra[keep]
+
+
 def _render_top_down(scene: GraspScene, camera: VirtualCamera) -> SceneView:
     """The top-down view does not depend on the query: a scene that keeps such views beside its model (a
     trained NeRF: :meth:`grasping.nerf_scene.NerfScene.render_cached`) renders it once for all queries."""
@@ -454,6 +528,17 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
         # neighbourhood): the cloud point nearest the seed may be an off-surface rim point of a NeRF, or the
         # table beside a thin, low part.
         idx = fill.fill(seed, reference=reference, competitors=competitors)
+        if cfg.plan_fill:
+            region = plan_fill(fill, view, pix, reference, competitors, project, cfg)
+            # the region's pixels start the fill as a seed would (a single depth, confirmed by the scene cloud: a
+            # floater's pixel starts nothing); every top-down point near the seed went into the cloud, so its
+            # voxel's point is the nearest one
+            seen = view.points[confirmed_pixels(view, region & single_depth(view), confirmed)]
+            seen = seen[np.linalg.norm(seen - seed, axis=1) <= cfg.object_crop_radius]
+            if len(seen):
+                bridged = fill.fill(seed, reference=reference, competitors=competitors, starts=fill.tree.query(seen)[1])
+                idx = np.union1d(idx, own_pieces(scene, points, np.setdiff1d(bridged, idx), phrase, search,
+                                                 fill_cfg.radius, cfg))
         fill_mask = np.zeros(len(points), dtype=bool)
         fill_mask[idx] = True
         table = TableAppearance.from_view(view, fg, project, cfg.thin_parts)

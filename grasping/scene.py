@@ -25,7 +25,12 @@ from jaxtyping import Bool, Float
 
 from robot.hardware.camera import CameraIntrinsics
 
-__all__ = ["GraspScene", "MAX_DEPTH_SPREAD", "PointRelevancy", "SceneView", "VirtualCamera", "relevancy_scale_search"]
+__all__ = ["GraspScene", "MAX_DEPTH_SPREAD", "PointRelevancy", "RELEVANCY_EVEN", "SceneView", "VirtualCamera",
+           "relevancy_scale_search"]
+
+RELEVANCY_EVEN = 0.5
+"""LERF's relevancy where a phrase is no closer to an embedding than the canonical negatives are
+(:mod:`lerftogo_method.relevancy`): above it the phrase describes what is there better than "stuff" does."""
 
 MAX_DEPTH_SPREAD = 0.01
 """Metres: a pixel whose ray spreads the middle half of its weight (:attr:`SceneView.depth_spread`) over more than

@@ -300,6 +300,27 @@ def test_flood_fill_stops_at_a_radius_gap():
     assert set(np.unique(lab[got])) == {1}
 
 
+def test_flood_fill_also_fills_from_the_given_starts():
+    """Starts on the far side of a gap (the points a top-down region bridges to) add their component; a start that
+    fails the feature test adds nothing."""
+    rng = np.random.default_rng(5)
+    a = box_cloud((0.0, 0.0, 0.03), (0.02, 0.02, 0.03), spacing=0.002)
+    b = box_cloud((0.052, 0.0, 0.03), (0.02, 0.02, 0.03), spacing=0.002)  # 12 mm gap, same features
+    pts, _, lab = scene(a, b)
+    feats = _features_for(np.minimum(lab, 1), rng, np.array([[0.0], [3.0]]))
+    cfg = FloodFillConfig(radius=0.006, threshold=0.5, relative_threshold=False)
+    fill = cfg.setup(pts, feats)
+    seed = int(np.flatnonzero(lab == 1)[0])
+    assert set(np.unique(lab[fill.fill(seed)])) == {1}
+    for method in ("graph", "frontier"):
+        fill = FloodFillConfig(radius=0.006, threshold=0.5, relative_threshold=False, method=method).setup(pts, feats)
+        got = fill.fill(seed, starts=np.flatnonzero(lab == 2)[:1])
+        missed = (lab == 2).sum() - np.isin(got, np.flatnonzero(lab == 2)).sum()
+        assert set(np.unique(lab[got])) == {1, 2} and missed <= 2
+        # a table point as a start fails the test (its feature is 3 from the seed's): nothing of the table joins
+        assert set(np.unique(lab[fill.fill(seed, starts=np.flatnonzero(lab == 0)[:5])])) == {1}
+
+
 # ---------------------------------------------------------------------------------------------------
 # NMS
 

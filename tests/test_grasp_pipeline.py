@@ -278,6 +278,108 @@ def test_only_pixels_the_scene_cloud_confirms_may_seed():
     assert confirmed_pixels(view, candidates, None).tolist() == candidates.tolist()
 
 
+def _plan_view():
+    """A 5x30 top-down strip at 4 mm per pixel: a blade (columns 0-9), a 3-pixel band of haze over the step to its
+    handle (10-12: valid, DINO between the two), the handle (13-20), the table (21-23), then a look-alike object."""
+    from types import SimpleNamespace
+
+    dino = np.zeros((5, 30, 2), np.float32)
+    dino[:, :10] = [1.0, 0.0]
+    dino[:, 10:13] = [0.9, 0.2]
+    dino[:, 13:21] = [0.8, 0.3]
+    dino[:, 21:24] = [-2.0, 0.0]
+    dino[:, 24:] = [1.0, 0.0]
+    return SimpleNamespace(valid=np.ones((5, 30), bool), dino=dino)
+
+
+def test_the_top_down_region_crosses_haze_but_not_the_table():
+    from grasping.flood_fill import FloodFillConfig
+    from grasping.object_extraction import ObjectExtractionConfig, plan_fill
+
+    view = _plan_view()
+    fill = FloodFillConfig(threshold=1.0, relative_threshold=False).setup(np.zeros((1, 3)), np.zeros((1, 2)))
+    table = np.array([[-2.0, 0.0]], np.float32)
+    region = plan_fill(fill, view, 2 * 30 + 3, np.array([1.0, 0.0]), table, lambda f: f, ObjectExtractionConfig())
+    assert region[:, :21].all() and not region[:, 21:].any()
+    # steps of the fill's radius: a 3-pixel table band is wider (16 mm between the pixels on either side)
+    wide = FloodFillConfig(radius=0.017, threshold=1.0, relative_threshold=False).setup(np.zeros((1, 3)),
+                                                                                       np.zeros((1, 2)))
+    assert plan_fill(wide, view, 63, np.array([1.0, 0.0]), table, lambda f: f, ObjectExtractionConfig())[:, 24:].all()
+    # the feature test is the fill's own: with a tighter threshold the handle (0.36 from the blade) stays out
+    tight = FloodFillConfig(threshold=0.3, relative_threshold=False).setup(np.zeros((1, 3)), np.zeros((1, 2)))
+    region = plan_fill(tight, view, 63, np.array([1.0, 0.0]), table, lambda f: f, ObjectExtractionConfig())
+    assert region[:, :13].all() and not region[:, 13:].any()
+
+
+def test_a_bridged_piece_joins_only_where_the_phrase_describes_it():
+    """Pieces the top-down region bridged to: kept where the phrase beats the canonical negatives and, where the
+    scene knows its objects, every other object's phrase (a trained Kitchen's dust brush, bridged from the dish scrub
+    brush over haze: 0.30 for "dish scrub brush", 0.72 for "dust brush")."""
+    from grasping.object_extraction import ObjectExtractionConfig, SeedSearch, own_pieces
+
+    # three pieces, each two points 5 mm apart (one component at the 1 cm radius), 1 m apart; x picks the scores
+    points = np.array([[0.0, 0, 0], [0.0, 0, 0.005], [1.0, 0, 0], [1.0, 0, 0.005], [2.0, 0, 0], [2.0, 0, 0.005]])
+    scores = {"bread knife": [0.3, 0.2, -0.1], "steak knife": [0.1, 0.4, -0.3]}
+    search = SeedSearch(relevancy=np.zeros(1), scale=0.05, activation=0.99, seed_scales=(0.05,))
+    cfg = ObjectExtractionConfig()
+    known = own_pieces(_PhraseScene(scores, list(scores)), points, np.arange(6), "bread knife", search, 0.01, cfg)
+    assert known.tolist() == [0, 1]
+    unknown = own_pieces(_PhraseScene(scores, []), points, np.arange(6), "bread knife", search, 0.01, cfg)
+    assert unknown.tolist() == [0, 1, 2, 3]
+    assert own_pieces(_PhraseScene(scores, []), points, np.arange(0), "bread knife", search, 0.01, cfg).size == 0
+
+
+class _HazeBand(_HazeOver):
+    """A trained NeRF's haze over the step between two parts of one object: every pixel whose point lies within
+    ``width`` of where the parts meet has no single depth in any view, so the object's cloud has a gap there."""
+
+    def __init__(self, inner, cloud_points, object_id: str, width: float = 0.012) -> None:
+        super().__init__(inner, [object_id], lift=0.03, every_other=False)
+        from scipy.spatial import cKDTree
+
+        labels = inner.label_of_points(cloud_points)
+        mine = [k for k, o in enumerate(inner.labels.object_ids) if o == object_id]
+        parts = sorted({inner.labels.part_names[k] for k in mine})
+        sides = [cloud_points[np.isin(labels, [k for k in mine if inner.labels.part_names[k] == p])] for p in parts[:2]]
+        near = cKDTree(sides[1]).query(sides[0])[0] <= width
+        self._junction = cKDTree(sides[0][near])
+        self._width = width
+
+    def render(self, camera, phrases=(), with_dino=True):
+        from dataclasses import replace
+
+        view = self._inner.render(camera, phrases, with_dino)
+        gap = self._junction.query(view.points.reshape(-1, 3))[0].reshape(view.valid.shape)
+        hazy = view.valid & (gap <= self._width)
+        points = view.points.copy()
+        points[hazy, 2] += self._lift
+        self._hazy.append(points[hazy])
+        return replace(view, points=points, depth_spread=np.where(hazy, self._lift, 0.001))
+
+
+@pytest.mark.slow
+def test_haze_between_two_parts_does_not_cut_the_object_in_two(gt_scenes):
+    """The cpu-fast Knives NeRF's case: haze over the bread knife's blade-handle step leaves a gap in the object's
+    cloud wider than the fill's radius. The top-down region, which crosses the haze, bridges it: the mask holds both
+    parts, and nothing of the knives beside it."""
+    from dataclasses import replace
+
+    from grasping.object_extraction import ObjectExtractionConfig, extract_objects
+
+    inner, cloud = gt_scenes["knives"]
+    hazy = _HazeBand(inner, cloud.points, "bread_knife")
+    parts = {}
+    for bridge in (False, True):
+        found = extract_objects(hazy, "bread knife", replace(ObjectExtractionConfig(), plan_fill=bridge))[0]
+        labels = inner.label_of_points(found.points)
+        assert np.mean([inner.labels.object_ids[k] == "bread_knife" for k in labels]) > 0.9
+        names = [inner.labels.part_names[k] for k in labels if inner.labels.object_ids[k] == "bread_knife"]
+        parts[bridge] = {p: names.count(p) for p in set(names)}
+    # without the bridge the fill keeps the seed's side of the gap only
+    assert min(parts[False].get("blade", 0), parts[False].get("handle", 0)) < 0.1 * max(parts[False].values()), parts
+    assert min(parts[True].get("blade", 0), parts[True].get("handle", 0)) > 0.5 * max(parts[True].values()), parts
+
+
 @pytest.mark.slow
 def test_all_instances_returns_every_matching_object(gt_scenes):
     from grasping.object_extraction import ObjectExtractionConfig, extract_objects
