@@ -51,7 +51,7 @@ from grasping.thin_parts import TableAppearance, ThinPartCompletionConfig
 from grasping.view_normals import view_normals
 
 __all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "SeedSearch", "competing_phrases",
-           "confirmed_pixels", "extract_objects", "log_scale_weights", "orbit_cameras", "own_pieces", "plan_fill",
+           "confirmed_pixels", "confirmed_points", "extract_objects", "log_scale_weights", "orbit_cameras", "own_pieces", "plan_fill",
            "seed_search", "single_depth", "top_down_camera"]
 
 
@@ -108,6 +108,9 @@ class ObjectExtractionConfig:
     thin_parts: ThinPartCompletionConfig = field(default_factory=ThinPartCompletionConfig)
     """After the fill: the non-table points joined to the mask (a trained field's DINO blurs thin parts into the
     table; :mod:`grasping.thin_parts`)."""
+    detached_parts: bool = True
+    """Let the thin-part completion add the non-table pieces of the cloud that nothing joins to the mask, where the
+    phrase describes them (:func:`own_pieces`): a plug beyond a cable that the views did not reconstruct."""
     plan_fill: bool = True
     """Start the fill over the cloud also from the points of the seed's region in the top-down view (:func:`plan_fill`):
     a gap in a trained field's surface then does not cut an object in two."""
@@ -480,11 +483,20 @@ def confirmed_pixels(view: SceneView, candidates: Bool[np.ndarray, "H W"],
     bottle, on nothing, and the object mask was cut around them."""
     if confirmed is None or len(confirmed) == 0 or not candidates.any():
         return candidates
-    d, _ = cKDTree(np.asarray(confirmed, dtype=np.float64)).query(view.points[candidates],
-                                                                  distance_upper_bound=MAX_DEPTH_SPREAD)
     out = np.zeros_like(candidates)
-    out[candidates] = np.isfinite(d)
+    out[candidates] = confirmed_points(view.points[candidates], confirmed)
     return out if out.any() else candidates
+
+
+def confirmed_points(points: Float[np.ndarray, "N 3"],
+                     confirmed: Optional[Float[np.ndarray, "M 3"]]) -> Bool[np.ndarray, "N"]:
+    """Which ``points`` lie within :data:`MAX_DEPTH_SPREAD` of a ``confirmed`` point (all of them when there are
+    none to compare with)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if confirmed is None or len(confirmed) == 0 or not len(points):
+        return np.ones(len(points), dtype=bool)
+    d, _ = cKDTree(np.asarray(confirmed, dtype=np.float64)).query(points, distance_upper_bound=MAX_DEPTH_SPREAD)
+    return np.isfinite(d)
 
 
 def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtractionConfig] = None,
@@ -542,8 +554,14 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
         fill_mask = np.zeros(len(points), dtype=bool)
         fill_mask[idx] = True
         table = TableAppearance.from_view(view, fg, project, cfg.thin_parts)
+        describes = None
+        if cfg.detached_parts:
+            # a detached piece joins as a seed would: where the scene cloud confirms it (a floater's points never do)
+            def describes(extra: np.ndarray) -> np.ndarray:
+                extra = extra[confirmed_points(points[extra], confirmed)]
+                return own_pieces(scene, points, extra, phrase, search, fill_cfg.radius, cfg)
         mask = cfg.thin_parts.setup().complete(points, colors, fill.features, fill_mask, reference, table,
-                                               competitors[n_table:][solid], fill_cfg.radius)
+                                               competitors[n_table:][solid], fill_cfg.radius, describes)
         t_fill = time.perf_counter() - t1 - t_orbit
         results.append(ExtractedObject(
             phrase=phrase, points=points[mask], colors=colors[mask], dino=dino[mask], seed=seed, seed_relevancy=value,

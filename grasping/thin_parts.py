@@ -29,10 +29,10 @@ the benchmark sees: its thin parts are already in the DINO mask.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Optional
 
 import numpy as np
-from jaxtyping import Bool, Float
+from jaxtyping import Bool, Float, Int
 from grasping.flood_fill import seeded_components
 from grasping.proposals.antipodal import AntipodalConfig, table_band
 
@@ -127,11 +127,15 @@ class ThinPartCompletion:
 
     def complete(self, points: Float[np.ndarray, "N 3"], colors: Float[np.ndarray, "N 3"],
                  features: Float[np.ndarray, "N K"], mask: Bool[np.ndarray, "N"], reference: Float[np.ndarray, "K"],
-                 table: TableAppearance, others: Float[np.ndarray, "O K"], radius: float) -> Bool[np.ndarray, "N"]:
+                 table: TableAppearance, others: Float[np.ndarray, "O K"], radius: float,
+                 describes: Optional[Callable[[Int[np.ndarray, "E"]], Int[np.ndarray, "A"]]] = None
+                 ) -> Bool[np.ndarray, "N"]:
         """``mask`` with the non-table points joined to it within ``radius`` steps (never fewer points).
 
         ``features`` are the cloud's projected DINO (the fill's projection), ``reference`` the seed's, ``others`` the
-        projected median DINO of the other objects the top-down view shows."""
+        projected median DINO of the other objects the top-down view shows. ``describes`` (given the candidates that
+        nothing joins to the mask, returns those the query describes: :func:`grasping.object_extraction.own_pieces`)
+        adds pieces the cloud does not link: a plug beyond a cable the views did not reconstruct."""
         mask = np.asarray(mask, dtype=bool)
         if not self.config.enabled or not mask.any() or len(points) < 2:
             return mask
@@ -148,4 +152,8 @@ class ThinPartCompletion:
         nodes = np.flatnonzero(mask | candidate)
         out = mask.copy()
         out[nodes[seeded_components(np.asarray(points)[nodes], np.flatnonzero(mask[nodes]), radius)]] = True
+        if describes is not None:
+            apart = np.flatnonzero(candidate & ~out)
+            if len(apart):
+                out[describes(apart)] = True
         return out

@@ -65,6 +65,28 @@ def test_a_thin_part_blurred_into_the_table_rejoins_its_object(seed):
     assert not out[names == "cable"].any(), "a thin thing not joined to the object must not join"
 
 
+def test_a_detached_piece_joins_only_where_the_query_describes_it():
+    """The cable 6 cm away is a piece nothing joins to the mask (a plug beyond a cable the views did not reconstruct):
+    it joins when ``describes`` says the query describes it, and only the pieces it names are offered."""
+    names, pts, rgb, dino, table = _scene()
+    fill = names == "body"
+    offered = []
+
+    def describes(extra):
+        offered.append(set(names[extra]))
+        return extra[names[extra] == "cable"]
+
+    out = ThinPartCompletionConfig().setup().complete(pts, rgb, dino, fill, BODY_DINO, table, OTHER_DINO[None], 0.01,
+                                                      describes)
+    assert out[names == "cable"].all() and out[names == "strap"].mean() > 0.95
+    assert not out[names == "neighbour"].any()
+    # offered: the candidates left apart (the cable, stray table points), never the neighbour that looks like itself
+    assert "cable" in offered[0] and "neighbour" not in offered[0] and "strap" not in offered[0]
+    refused = ThinPartCompletionConfig().setup().complete(pts, rgb, dino, fill, BODY_DINO, table, OTHER_DINO[None],
+                                                          0.01, lambda extra: extra[:0])
+    assert not refused[names == "cable"].any()
+
+
 def test_disabled_completion_returns_the_fill():
     names, fill, out = _complete(ThinPartCompletionConfig(enabled=False))
     assert np.array_equal(out, fill)
