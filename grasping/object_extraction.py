@@ -443,7 +443,11 @@ def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[n
     region reached the dust brush beside it (its DINO 0.78 from the seed's, under the cap of 1.25); there the dust
     brush piece scored 0.30 for "dish scrub brush" and 0.72 for "dust brush", while the bread knife's handle, bridged
     to its blade, scored 0.77 for "bread knife" (the steak knife 0.56). ``max_points`` evenly spaced points of a piece
-    stand for it."""
+    stand for it.
+
+    Where the scene does not know its objects (a real capture) only the first test guards, and it does not tell two
+    objects of one kind apart: on a cpu-fast Fragile NeRF the blue sunglasses, bridged from the pink ones, scored 0.73
+    for "pink sunglasses" (0.83 for their own phrase)."""
     extra = np.asarray(extra, dtype=np.int64)
     if not len(extra):
         return extra

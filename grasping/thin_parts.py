@@ -20,9 +20,12 @@ object-centric cloud that
 * is **joined to the mask** through such points, by steps of at most the flood fill's radius.
 
 So a strap stays with its camera (on that NeRF 8 % of the strap's cloud points were in the fill's mask, 77 % after
-the completion), and a neighbour's body never joins: it looks like itself. It joins only what the cloud links: a
-cable lower than the table's band and coloured like the table, or an earhook whose link to the frame the views did
-not reconstruct, stays out. Exact geometry (a ground-truth scene, whose DINO has no such blur) changes nothing that
+the completion), and a neighbour's body never joins: it looks like itself. What the cloud does not link (a plug
+beyond a cable lower than the table's band and coloured like the table, an earhook whose link to the frame the views
+did not reconstruct) joins only where the caller's ``describes`` says the query describes it: in object extraction,
+where the scene cloud confirms the piece and the object phrase scores it above the canonical negatives and above
+every other object's phrase (:func:`grasping.object_extraction.own_pieces`; on the cpu-fast Cords NeRF the power
+strip's plug, 39 mm from its mask, and the ethernet dongle's usb plug, 48 mm from its). Exact geometry (a ground-truth scene, whose DINO has no such blur) changes nothing that
 the benchmark sees: its thin parts are already in the DINO mask.
 """
 
