@@ -51,8 +51,8 @@ from grasping.thin_parts import TableAppearance, ThinPartCompletionConfig
 from grasping.view_normals import view_normals
 
 __all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "SeedSearch", "competing_phrases",
-           "confirmed_pixels", "confirmed_points", "extract_objects", "log_scale_weights", "orbit_cameras", "own_pieces", "plan_fill",
-           "seed_search", "single_depth", "top_down_camera"]
+           "confirmed_pixels", "confirmed_points", "extract_objects", "log_scale_weights", "orbit_cameras", "own_pieces",
+           "plan_fill", "seed_search", "single_depth", "top_down_camera"]
 
 
 class ObjectNotFoundError(RuntimeError):
@@ -433,8 +433,9 @@ def plan_fill(fill: FloodFill, view: SceneView, pix: int, reference: Float[np.nd
 def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[np.ndarray, "E"], phrase: str,
                search: SeedSearch, radius: float, config: ObjectExtractionConfig,
                max_points: int = 256) -> Int[np.ndarray, "A"]:
-    """Of the cloud points ``extra`` that the fill reached only through the top-down region (:func:`plan_fill`), those
-    in pieces (``radius``-connected components) that the phrase describes: the piece's mean relevancy, averaged over
+    """Of the cloud points ``extra`` that the fill from the seed did not reach (what only the top-down region reaches,
+    :func:`plan_fill`, or the thin-part candidates nothing links to the mask, :mod:`grasping.thin_parts`), those in
+    pieces (``radius``-connected components) that the phrase describes: the piece's mean relevancy, averaged over
     the seed's scales as the seed's own is, is above :data:`grasping.scene.RELEVANCY_EVEN`, and, where the scene
     knows its objects, no other object's phrase (:func:`competing_phrases`) scores higher there.
 
@@ -456,8 +457,9 @@ def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[n
     grid = np.asarray(config.scales or scene.query_scales, dtype=np.float64)
     weights = log_scale_weights(grid)[np.isin(grid, search.seed_scales)]
     weights = weights / weights.sum()
-    samples = [np.flatnonzero(labels == c) for c in range(int(labels.max()) + 1)]
-    samples = [m[np.linspace(0, len(m) - 1, min(len(m), max_points)).astype(np.int64)] for m in samples]
+    order = np.argsort(labels, kind="stable")
+    pieces = np.split(order, np.cumsum(np.bincount(labels))[:-1])
+    samples = [m[np.linspace(0, len(m) - 1, min(len(m), max_points)).astype(np.int64)] for m in pieces]
     flat = np.concatenate(samples)
     table = scene.per_scale_relevancy(np.asarray(points)[extra[flat]], [phrase, *rivals], list(search.seed_scales))
     score = {p: t @ weights for p, t in table.items()}
@@ -468,7 +470,7 @@ def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[n
         start += len(sample)
         own = float(score[phrase][part].mean())
         if own > RELEVANCY_EVEN and all(own >= float(score[r][part].mean()) for r in rivals):
-            keep[labels == c] = True
+            keep[pieces[c]] = True
     return extra[keep]
 
 
