@@ -361,7 +361,8 @@ class _HazeBand(_HazeOver):
 def test_haze_between_two_parts_does_not_cut_the_object_in_two(gt_scenes):
     """The cpu-fast Knives NeRF's case: haze over the bread knife's blade-handle step leaves a gap in the object's
     cloud wider than the fill's radius. The top-down region, which crosses the haze, bridges it: the mask holds both
-    parts, and nothing of the knives beside it."""
+    parts, and nothing of the knives beside it. (The detached-piece completion, off here, would also join the far
+    side as a piece the phrase describes; the default runs both.)"""
     from dataclasses import replace
 
     from grasping.object_extraction import ObjectExtractionConfig, extract_objects
@@ -369,15 +370,19 @@ def test_haze_between_two_parts_does_not_cut_the_object_in_two(gt_scenes):
     inner, cloud = gt_scenes["knives"]
     hazy = _HazeBand(inner, cloud.points, "bread_knife")
     parts = {}
-    for bridge in (False, True):
-        found = extract_objects(hazy, "bread knife", replace(ObjectExtractionConfig(), plan_fill=bridge))[0]
+    for bridge in (False, True, "default"):
+        cfg = ObjectExtractionConfig() if bridge == "default" else replace(ObjectExtractionConfig(), plan_fill=bridge,
+                                                                            detached_parts=False)
+        found = extract_objects(hazy, "bread knife", cfg)[0]
         labels = inner.label_of_points(found.points)
         assert np.mean([inner.labels.object_ids[k] == "bread_knife" for k in labels]) > 0.9
         names = [inner.labels.part_names[k] for k in labels if inner.labels.object_ids[k] == "bread_knife"]
         parts[bridge] = {p: names.count(p) for p in set(names)}
     # without the bridge the fill keeps the seed's side of the gap only
     assert min(parts[False].get("blade", 0), parts[False].get("handle", 0)) < 0.1 * max(parts[False].values()), parts
-    assert min(parts[True].get("blade", 0), parts[True].get("handle", 0)) > 0.5 * max(parts[True].values()), parts
+    for bridged in (True, "default"):
+        both = min(parts[bridged].get("blade", 0), parts[bridged].get("handle", 0))
+        assert both > 0.5 * max(parts[bridged].values()), parts
 
 
 @pytest.mark.slow
