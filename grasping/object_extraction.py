@@ -436,8 +436,8 @@ def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[n
     """Of the cloud points ``extra`` that the fill from the seed did not reach (what only the top-down region reaches,
     :func:`plan_fill`, or the thin-part candidates nothing links to the mask, :mod:`grasping.thin_parts`), those in
     pieces (``radius``-connected components) that the phrase describes: the piece's mean relevancy, averaged over
-    the seed's scales as the seed's own is, is above :data:`grasping.scene.RELEVANCY_EVEN`, and, where the scene
-    knows its objects, no other object's phrase (:func:`competing_phrases`) scores higher there.
+    the seed's scales as the seed's own is, is above :data:`grasping.scene.RELEVANCY_EVEN`, and no other of the scene's
+    objects' phrases (:func:`competing_phrases`) scores higher there.
 
     A bridge over haze is a bridge over the feature test's blind spot too: a trained field renders haze between two
     objects that stand close, and their DINO may be alike. On a cpu-fast Kitchen NeRF the dish scrub brush's top-down
@@ -446,12 +446,13 @@ def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[n
     to its blade, scored 0.77 for "bread knife" (the steak knife 0.56). ``max_points`` evenly spaced points of a piece
     stand for it.
 
-    Where the scene does not know its objects (a real capture) only the first test guards, and it does not tell two
-    objects of one kind apart: on a cpu-fast Fragile NeRF the blue sunglasses, bridged from the pink ones, scored 0.73
-    for "pink sunglasses" (0.83 for their own phrase)."""
+    Where the scene does not know its objects (a real capture) no piece joins: the first test alone does not tell two
+    objects of one kind apart (on a cpu-fast Fragile NeRF the blue sunglasses, bridged from the pink ones, scored 0.73
+    for "pink sunglasses", 0.83 for their own phrase), and with it alone the paper suite's NeRF re-query fell from
+    52 / 40 / 38 to 45 / 37 / 35 (neighbouring mugs, knives, spoons, lollipops merged)."""
     extra = np.asarray(extra, dtype=np.int64)
-    if not len(extra):
-        return extra
+    if not len(extra) or not scene.object_names():
+        return extra[:0]
     labels = radius_components(np.asarray(points)[extra], radius)
     rivals = competing_phrases(phrase, scene.object_names())
     grid = np.asarray(config.scales or scene.query_scales, dtype=np.float64)

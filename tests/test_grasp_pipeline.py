@@ -312,8 +312,8 @@ def test_the_top_down_region_crosses_haze_but_not_the_table():
 
 
 def test_a_bridged_piece_joins_only_where_the_phrase_describes_it():
-    """Pieces the top-down region bridged to: kept where the phrase beats the canonical negatives and, where the
-    scene knows its objects, every other object's phrase (a trained Kitchen's dust brush, bridged from the dish scrub
+    """Pieces the top-down region bridged to: kept where the phrase beats the canonical negatives and every other
+    object's phrase the scene knows, none where it knows none (a trained Kitchen's dust brush, bridged from the dish scrub
     brush over haze: 0.30 for "dish scrub brush", 0.72 for "dust brush")."""
     from grasping.object_extraction import ObjectExtractionConfig, SeedSearch, own_pieces
 
@@ -324,8 +324,11 @@ def test_a_bridged_piece_joins_only_where_the_phrase_describes_it():
     cfg = ObjectExtractionConfig()
     known = own_pieces(_PhraseScene(scores, list(scores)), points, np.arange(6), "bread knife", search, 0.01, cfg)
     assert known.tolist() == [0, 1]
-    unknown = own_pieces(_PhraseScene(scores, []), points, np.arange(6), "bread knife", search, 0.01, cfg)
-    assert unknown.tolist() == [0, 1, 2, 3]
+    # without known objects nothing tells a look-alike neighbour apart: no piece joins
+    assert own_pieces(_PhraseScene(scores, []), points, np.arange(6), "bread knife", search, 0.01, cfg).size == 0
+    # only refinements of the phrase known: no rival, the 0.5 test decides
+    alone = own_pieces(_PhraseScene(scores, ["bread knife"]), points, np.arange(6), "bread knife", search, 0.01, cfg)
+    assert alone.tolist() == [0, 1, 2, 3]
     assert own_pieces(_PhraseScene(scores, []), points, np.arange(0), "bread knife", search, 0.01, cfg).size == 0
 
 
