@@ -313,8 +313,8 @@ def test_the_top_down_region_crosses_haze_but_not_the_table():
 
 def test_a_bridged_piece_joins_only_where_the_phrase_describes_it():
     """Pieces the top-down region bridged to: kept where the phrase beats the canonical negatives and every other
-    object's phrase the scene knows, none where it knows none (a trained Kitchen's dust brush, bridged from the dish scrub
-    brush over haze: 0.30 for "dish scrub brush", 0.72 for "dust brush")."""
+    object's phrase the scene knows, none where it knows none (a trained Kitchen's dust brush, bridged from the dish
+    scrub brush over haze: 0.30 for "dish scrub brush", 0.72 for "dust brush")."""
     from grasping.object_extraction import ObjectExtractionConfig, SeedSearch, own_pieces
 
     # three pieces, each two points 5 mm apart (one component at the 1 cm radius), 1 m apart; x picks the scores
