@@ -18,6 +18,8 @@ store absolute paths in ``config.yml`` (:mod:`lerftogo_method.run_config`).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
@@ -37,22 +39,33 @@ from lerftogo_method.depth_ranking import DepthRankingPixelSamplerConfig
 register_checkpoint_safe_globals()
 
 
+@dataclass
+class FusedAdamOptimizerConfig(AdamOptimizerConfig):
+    """nerfstudio's Adam, run as torch's fused kernel: the same update (to float rounding, 1.2e-7 after 20 identical
+    updates) in one pass over each parameter instead of a dozen, which matters for hash tables of millions of rows.
+    ``lerftogo-cpu`` on 2 cores: the optimizers' share of a geometry step 8.4-11.6 -> 2.9-3.9 ms, of a tail step
+    4.0-8.0 -> 1.4-2.6 ms (``benchmarks/bench_cpu_training_step.py``); CUDA has the same kernel."""
+
+    fused: bool = True
+    """``torch.optim.Adam(fused=...)``; False restores torch's default implementation."""
+
+
 def _optimizers(max_steps: int) -> dict:
     return {
         "proposal_networks": {
-            "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=1e-2, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max(max_steps, 1) * 10),
         },
         "fields": {
-            "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=1e-2, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max(max_steps, 1) * 10),
         },
         "language": {  # the paper: weight decay 1e-7 on the language field
-            "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15, weight_decay=1e-7),
+            "optimizer": FusedAdamOptimizerConfig(lr=1e-2, eps=1e-15, weight_decay=1e-7),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-3, max_steps=max(max_steps, 1) * 10),
         },
         "camera_opt": {
-            "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=1e-3, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max_steps),
         },
     }
