@@ -74,3 +74,22 @@ def test_an_inaccurate_route_is_not_taken():
 def test_the_route_is_not_taken_when_turned_off():
     result = _run("off", LERFTOGO_ONEDNN_MATMUL="0")
     assert not result["held"] and result["inside"] == result["before"], result
+
+
+def test_the_training_loop_runs_under_the_route_and_restores_it(monkeypatch):
+    import torch
+    from nerfstudio.engine.trainer import Trainer
+
+    from lerftogo_method.cpu_matmul import onednn_is_float32_accurate
+    from lerftogo_method.lerftogo_config import lerftogo_cpu_config, lerftogo_paper_config
+    from lerftogo_method.run_config import LerfTogoTrainer
+
+    assert lerftogo_cpu_config()._target is LerfTogoTrainer and lerftogo_paper_config()._target is LerfTogoTrainer
+    settings = torch.backends.mkldnn.matmul
+    before = settings.fp32_precision
+    seen = []
+    monkeypatch.delenv("LERFTOGO_ONEDNN_MATMUL", raising=False)
+    monkeypatch.setattr(Trainer, "train", lambda self: seen.append(settings.fp32_precision))
+    LerfTogoTrainer.train(object.__new__(LerfTogoTrainer))  # nerfstudio's loop stood in for: the setting it sees
+    assert seen == ["bf16" if onednn_is_float32_accurate() else before]
+    assert settings.fp32_precision == before
