@@ -34,7 +34,7 @@ import math
 import re
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from jaxtyping import Bool, Float, Int
@@ -50,7 +50,7 @@ from grasping.scene import MAX_DEPTH_SPREAD, RELEVANCY_EVEN, GraspScene, PointRe
 from grasping.thin_parts import TableAppearance, ThinPartCompletionConfig
 from grasping.view_normals import view_normals
 
-__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "SeedSearch", "competing_phrases",
+__all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "SceneCloudCheck", "SeedSearch", "competing_phrases",
            "confirmed_pixels", "confirmed_points", "extract_objects", "log_scale_weights", "orbit_cameras", "own_pieces",
            "plan_fill", "seed_search", "single_depth", "top_down_camera"]
 
@@ -482,32 +482,50 @@ def _render_top_down(scene: GraspScene, camera: VirtualCamera) -> SceneView:
     return render(camera, with_dino=True) if render is not None else scene.render(camera, with_dino=True)
 
 
+class SceneCloudCheck:
+    """Whether points lie within :data:`MAX_DEPTH_SPREAD` of the scene cloud (which keeps only what other views see
+    too), with one KD-tree over the cloud built for every check of a query (seeds, the top-down region's starts,
+    detached pieces) rather than one per check. Without a cloud every point passes."""
+
+    def __init__(self, confirmed: Optional[Float[np.ndarray, "M 3"]]) -> None:
+        cloud = None if confirmed is None else np.asarray(confirmed, dtype=np.float64).reshape(-1, 3)
+        self.tree = cKDTree(cloud) if cloud is not None and len(cloud) else None
+
+    @classmethod
+    def of(cls, confirmed: Union["SceneCloudCheck", Float[np.ndarray, "M 3"], None]) -> "SceneCloudCheck":
+        return confirmed if isinstance(confirmed, SceneCloudCheck) else cls(confirmed)
+
+    def points(self, points: Float[np.ndarray, "N 3"]) -> Bool[np.ndarray, "N"]:
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if self.tree is None or not len(points):
+            return np.ones(len(points), dtype=bool)
+        d, _ = self.tree.query(points, distance_upper_bound=MAX_DEPTH_SPREAD)
+        return np.isfinite(d)
+
+
 def confirmed_pixels(view: SceneView, candidates: Bool[np.ndarray, "H W"],
-                     confirmed: Optional[Float[np.ndarray, "M 3"]]) -> Bool[np.ndarray, "H W"]:
+                     confirmed: Union[SceneCloudCheck, Float[np.ndarray, "M 3"], None]) -> Bool[np.ndarray, "H W"]:
     """``candidates`` whose point lies within :data:`MAX_DEPTH_SPREAD` of a ``confirmed`` point (the scene cloud,
     which keeps only what other views see too), or all of them when none does. A floater can pass the single-depth
     test: on a cpu-fast Bottles NeRF the five best pixels for "purple cleaning spray" lay 26-28 mm above the
     bottle, on nothing, and the object mask was cut around them."""
-    if confirmed is None or len(confirmed) == 0 or not candidates.any():
+    check = SceneCloudCheck.of(confirmed)
+    if check.tree is None or not candidates.any():
         return candidates
     out = np.zeros_like(candidates)
-    out[candidates] = confirmed_points(view.points[candidates], confirmed)
+    out[candidates] = check.points(view.points[candidates])
     return out if out.any() else candidates
 
 
 def confirmed_points(points: Float[np.ndarray, "N 3"],
-                     confirmed: Optional[Float[np.ndarray, "M 3"]]) -> Bool[np.ndarray, "N"]:
+                     confirmed: Union[SceneCloudCheck, Float[np.ndarray, "M 3"], None]) -> Bool[np.ndarray, "N"]:
     """Which ``points`` lie within :data:`MAX_DEPTH_SPREAD` of a ``confirmed`` point (all of them when there are
     none to compare with)."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if confirmed is None or len(confirmed) == 0 or not len(points):
-        return np.ones(len(points), dtype=bool)
-    d, _ = cKDTree(np.asarray(confirmed, dtype=np.float64)).query(points, distance_upper_bound=MAX_DEPTH_SPREAD)
-    return np.isfinite(d)
+    return SceneCloudCheck.of(confirmed).points(points)
 
 
 def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtractionConfig] = None,
-                    confirmed: Optional[Float[np.ndarray, "M 3"]] = None) -> List[ExtractedObject]:
+                    confirmed: Union[SceneCloudCheck, Float[np.ndarray, "M 3"], None] = None) -> List[ExtractedObject]:
     """The instance(s) of ``phrase`` in ``scene``, best first (one unless ``config.all_instances``). With
     ``confirmed`` (the scene cloud's points) only pixels that it confirms may seed (:func:`confirmed_pixels`)."""
     cfg = config or ObjectExtractionConfig()
@@ -525,6 +543,7 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
     if not seedable.any():
         raise ObjectNotFoundError(f"no foreground pixel of the top-down view of {scene.name!r} has a single depth "
                                   f"(every one spreads its ray's weight over more than {MAX_DEPTH_SPREAD * 100:.0f} cm)")
+    confirmed = SceneCloudCheck.of(confirmed)  # one KD-tree over the scene cloud for every check below
     seedable = confirmed_pixels(view, seedable, confirmed)
     search = seed_search(scene, view.points[seedable], phrase, cfg)
     rel_img = np.zeros(fg.shape)

@@ -278,6 +278,29 @@ def test_only_pixels_the_scene_cloud_confirms_may_seed():
     assert confirmed_pixels(view, candidates, None).tolist() == candidates.tolist()
 
 
+@pytest.mark.slow
+def test_one_kd_tree_over_the_scene_cloud_serves_every_check_of_a_query(gt_scenes, monkeypatch):
+    """Seeds, the top-down region's starts and detached pieces are all checked against the scene cloud: one tree
+    over it per query (it was built once per check), and a prebuilt check answers as the cloud itself does."""
+    import grasping.object_extraction as extraction
+
+    scene, cloud = gt_scenes["mugs"]
+    sizes = []
+
+    class CountingTree(extraction.cKDTree):
+        def __init__(self, data, *args, **kwargs):
+            sizes.append(len(data))
+            super().__init__(data, *args, **kwargs)
+
+    monkeypatch.setattr(extraction, "cKDTree", CountingTree)
+    found = extraction.extract_objects(scene, "blue mug", confirmed=cloud.points)[0]
+    assert sizes.count(len(cloud.points)) == 1, sizes
+    check = extraction.SceneCloudCheck(cloud.points)
+    probe = np.concatenate([found.points[:50], found.points[:50] + [0.0, 0.0, 0.05]])
+    assert check.points(probe).tolist() == extraction.confirmed_points(probe, cloud.points).tolist()
+    assert check.points(probe[:50]).all() and not check.points(probe[50:]).all()
+
+
 def _plan_view():
     """A 5x30 top-down strip at 4 mm per pixel: a blade (columns 0-9), a 3-pixel band of haze over the step to its
     handle (10-12: valid, DINO between the two), the handle (13-20), the table (21-23), then a look-alike object."""
