@@ -91,7 +91,7 @@ def _warm_tail_cache(trainer, chunk: int = 4096) -> int:
             bundle = dm.train_ray_generator(part.to(dm.device))
             bundle.metadata[PIXEL_ID] = pixel_ids(part, dm.pixel_grid).to(bundle.origins.device)
             model(bundle)
-    return model._tail_cache.rendered
+    return model.tail_rays_rendered
 
 
 def _camera_at(cameras, index: int, width: int, height: int):
@@ -281,7 +281,7 @@ def main() -> None:
         "step_s": {"with_language": step_s["with language"], "geometry_only": step_s["geometry only"]},
         "step_ratio_language_over_geometry": ratio,
         "tail": {"step_s": step_s[TAIL], "ratio_over_with_language": step_s[TAIL] / step_s["with language"],
-                 "cached_pixels": cached, "rendered_while_timed": trainers[TAIL].pipeline.model._tail_cache.rendered - cached},
+                 "cached_pixels": cached, "rendered_while_timed": trainers[TAIL].pipeline.model.tail_rays_rendered - cached},
     }
     if ALL_SAMPLES in step_s:
         results["step_s"]["with_language_all_samples"] = step_s[ALL_SAMPLES]

@@ -100,11 +100,7 @@ class LanguageField(nn.Module):
         input). :meth:`render_clip` applies the last layer per ray instead of per sample."""
         features = self._clip_features(features)
         x = torch.cat([features, scale_m * SCALE_INPUT_PER_METRE], dim=-1)
-        x = x.view(-1, x.shape[-1])
-        net = self.clip_net
-        for layer in net.layers[:-1]:
-            x = net.activation(layer(x))
-        return x.view(*features.shape[:-1], -1)
+        return self._hidden_layers(self.clip_net, x.view(-1, x.shape[-1])).view(*features.shape[:-1], -1)
 
     def render_clip(self, weights: Float[Tensor, "*rays S 1"], features: Float[Tensor, "*rays S F"],
                     scale_m: Float[Tensor, "*rays S 1"]) -> Float[Tensor, "*rays D"]:
@@ -131,10 +127,7 @@ class LanguageField(nn.Module):
         assert net.out_activation is None and not net.skip_connections, "the fold needs a plain MLP with a linear last layer"
         x = self._dino_features(features)
         shape = x.shape[:-1]
-        x = x.reshape(-1, x.shape[-1])
-        act = self._inplace_activation(net)
-        for layer in net.layers[:-1]:
-            x = act(layer(x))
+        x = self._hidden_layers(net, x.reshape(-1, x.shape[-1]))
         summed = (weights.transpose(-1, -2) @ x.view(*shape, -1)).squeeze(-2)
         last = net.layers[-1]
         return torch.nn.functional.linear(summed, last.weight) + weights.sum(dim=-2) * last.bias
@@ -155,9 +148,16 @@ class LanguageField(nn.Module):
             return torch.cat([flat, flat.new_full((len(flat), 1), scale_input)], dim=-1).view(*features.shape[:-1], -1)
         act = self._inplace_activation(self.clip_net)
         x = act(torch.nn.functional.linear(flat, first.weight[:, :num_grid], first.bias + first.weight[:, num_grid] * scale_input))
-        for layer in layers[1:-1]:
+        return self._hidden_layers(self.clip_net, x, first=1).view(*features.shape[:-1], -1)
+
+    @classmethod
+    def _hidden_layers(cls, net: MLP, x: Float[Tensor, "N I"], first: int = 0) -> Float[Tensor, "N H"]:
+        """``net``'s layers from ``first`` up to (not including) its last, each followed by the activation: the
+        per-sample part of a head whose linear last layer is applied per ray (one owner for the three heads' loops)."""
+        act = cls._inplace_activation(net)
+        for layer in net.layers[first:-1]:
             x = act(layer(x))
-        return x.view(*features.shape[:-1], -1)
+        return x
 
     @staticmethod
     def _inplace_activation(net: MLP):

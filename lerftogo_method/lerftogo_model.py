@@ -410,6 +410,12 @@ class LerfTogoModel(NerfactoModel):
         without one, or before its language starts, keeps training geometry)."""
         return self.training and self.config.schedule.geometry_frozen(self.step) and self.language_active()
 
+    @property
+    def tail_rays_rendered(self) -> int:
+        """Rays whose frozen samples the language-only tail has rendered so far (a pixel found in its cache is not
+        counted): what the logs, the benchmarks and the tests read of the cache."""
+        return 0 if self._tail_cache is None else int(self._tail_cache.rendered)
+
     def _heaviest_samples(self, ray_samples, weights: Tensor) -> Samples:
         """Each ray's ``language_samples_per_ray`` heaviest samples (weights kept to the ray's total), detached:
         what the language field trains on, in a tail step or not."""
@@ -759,7 +765,7 @@ class LerfTogoModel(NerfactoModel):
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         if self.geometry_frozen():  # a tail step renders no colour
-            return {"language_tail_rendered_rays": torch.tensor(float(self._tail_cache.rendered if self._tail_cache else 0))}
+            return {"language_tail_rendered_rays": torch.tensor(float(self.tail_rays_rendered))}
         metrics = super().get_metrics_dict(outputs, batch)
         if self.training:
             metrics["depth_ranking_weight"] = torch.tensor(self.depth_ranking_weight(self.step))

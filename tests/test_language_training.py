@@ -300,11 +300,11 @@ def test_the_tail_trains_language_alone_from_cached_frozen_samples(mugs_capture:
     sum(losses.values()).backward()
     assert all(p.grad is None for p in model.field.parameters()) and all(p.grad is None for p in model.proposal_networks.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.language_field.parameters())
-    rendered = model._tail_cache.rendered
+    rendered = model.tail_rays_rendered
     supervised = ray_bundle.metadata[PIXEL_ID][-(language_rays or 64):]  # the language rays: the batch's last
     assert rendered == len(torch.unique(supervised)) <= (language_rays or 64)
     again = model(model.collider(ray_bundle))
-    assert model._tail_cache.rendered == rendered  # every pixel came from the cache
+    assert model.tail_rays_rendered == rendered  # every pixel came from the cache
     assert torch.allclose(again["clip"], tail["clip"]) and torch.allclose(again["dino"], tail["dino"])
 
 
