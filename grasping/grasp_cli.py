@@ -52,7 +52,9 @@ class GraspCliArgs:
     task: Optional[str] = None
     """A task in words ('uncork the wine'): an LLM chooses the object and part (see lerftogo-task)."""
     objects: Optional[str] = None
-    """Comma-separated object list for --task (default: the scene's objects when it is simulated)."""
+    """Comma-separated list of the scene's objects ('blue mug, white mug, teapot'): the LLM chooses among them for
+    --task, and on a trained model (--load-config) object extraction uses them to tell look-alike neighbours apart
+    (default: the scene's own list when it is simulated; a real capture has none)."""
     llm_base_url: Optional[str] = None
     """OpenAI-compatible API root for --task; unset: $OPENAI_BASE_URL."""
     llm_model: Optional[str] = None
@@ -81,8 +83,10 @@ def _load_scene(args: GraspCliArgs):
         raise ValueError("give exactly one of --load-config CONFIG.yml or --scene-gt DIR")
     if args.load_config is not None:
         from grasping.nerf_scene import NerfSceneConfig
+        from grasping.task_planner.cli import split_objects
 
-        return NerfSceneConfig().setup(args.load_config)
+        names = tuple(split_objects(args.objects)) if args.objects else None
+        return NerfSceneConfig(object_names=names).setup(args.load_config)
     from grasping.ground_truth_scene import GroundTruthSceneConfig
 
     return GroundTruthSceneConfig().setup(args.scene_gt)

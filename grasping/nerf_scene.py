@@ -50,6 +50,10 @@ class NerfSceneConfig:
     workspace_half_extent: Tuple[float, float] = (0.35, 0.35)
     """Default grasping box around the capture's centre (x, y half sizes, metres)."""
     workspace_height: Tuple[float, float] = (-0.01, 0.35)
+    object_names: Optional[Tuple[str, ...]] = None
+    """The scene's objects, as phrases ("blue mug", ...), when the user knows them: object extraction tells
+    look-alike neighbours apart with them (its identity test, the bridged and detached pieces). None: the capture's
+    ground-truth manifest where it has one (simulated), else none (a real capture: those tests are off)."""
     samples_per_ray: Optional[Tuple[int, ...]] = INFERENCE_SAMPLES_PER_RAY
     """Samples per ray of the model's two proposal passes and of its field in every render here (None: the trained
     counts)."""
@@ -131,6 +135,8 @@ class NerfScene:
         return centre + np.array([-hx, -hy, lo]), centre + np.array([hx, hy, hi])
 
     def object_names(self) -> List[str]:
+        if self.config.object_names is not None:
+            return [n.strip() for n in self.config.object_names if n.strip()]
         manifest = self.data_dir / "ground_truth" / "manifest.json"
         if not manifest.is_file():
             return []

@@ -544,6 +544,11 @@ def test_grasps_from_a_trained_model(trained_mugs, tmp_path: Path):
     config_path, capture = trained_mugs
     scene = NerfSceneConfig().setup(config_path)
     assert scene.feature_source == "oracle-clip + oracle-dino"
+    assert "blue mug" in scene.object_names()  # the simulated capture's manifest
+    from grasping.grasp_cli import GraspCliArgs, _load_scene
+
+    named = _load_scene(GraspCliArgs(output=tmp_path / "unused", load_config=config_path, objects="blue mug, ,teapot"))
+    assert named.object_names() == ["blue mug", "teapot"]  # what the user lists (lerftogo-grasp --objects) wins
     config = GraspQueryConfig()
     config.cloud.max_views = 8
     config.extraction.top_down_pixel_size = 0.006
