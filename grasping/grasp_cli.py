@@ -79,17 +79,10 @@ class GraspCliArgs:
 
 
 def _load_scene(args: GraspCliArgs):
-    if (args.load_config is None) == (args.scene_gt is None):
-        raise ValueError("give exactly one of --load-config CONFIG.yml or --scene-gt DIR")
-    if args.load_config is not None:
-        from grasping.nerf_scene import NerfSceneConfig
-        from grasping.task_planner.cli import split_objects
+    from grasping.scene import load_grasp_scene
+    from grasping.task_planner.cli import split_objects
 
-        names = tuple(split_objects(args.objects)) if args.objects else None
-        return NerfSceneConfig(object_names=names).setup(args.load_config)
-    from grasping.ground_truth_scene import GroundTruthSceneConfig
-
-    return GroundTruthSceneConfig().setup(args.scene_gt)
+    return load_grasp_scene(args.load_config, args.scene_gt, split_objects(args.objects) if args.objects else None)
 
 
 def resolve_query(args: GraspCliArgs, scene_objects: List[str], console: Console) -> Tuple[str, str, Optional[dict]]:

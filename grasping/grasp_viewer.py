@@ -34,7 +34,7 @@ from robot.hardware.grasp_row import check_grasps, depths, rotations, translatio
 from grasping.grasp_query import GraspQueryConfig, GraspQueryResult, NoGraspError, run_grasp_query
 from grasping.object_extraction import ObjectNotFoundError
 from grasping.ranking import RankedGrasps, RankingConfig
-from grasping.scene import GraspScene
+from grasping.scene import GraspScene, load_grasp_scene
 from lerftogo_method.query_text import parse_object_part
 from grasping.scene_cloud import SceneCloud, cached_scene_cloud
 from robot.cli_exit import exit_with
@@ -467,35 +467,24 @@ class GraspViewerCliArgs:
     """Output directory of lerftogo-sim-capture: its ground truth stands in for a trained model."""
     query: Optional[str] = None
     """Query to run at start, e.g. "mug; handle"."""
+    objects: Optional[str] = None
+    """Comma-separated list of the scene's objects ('blue mug, white mug, teapot'): on a trained model, object
+    extraction tells look-alike neighbours apart with them (a simulated capture's manifest lists its own)."""
     viewer: Annotated[GraspViewerConfig, tyro.conf.arg(name="")] = field(default_factory=GraspViewerConfig)
-
-
-def load_scene(load_config: Optional[Path], scene_gt: Optional[Path]) -> GraspScene:
-    """The scene behind exactly one of ``--load-config`` and ``--scene-gt``."""
-    if (load_config is None) == (scene_gt is None):
-        raise ValueError("pass exactly one of --load-config CONFIG.yml (a trained model) or --scene-gt DIR (a simulated capture)")
-    path = Path(scene_gt if scene_gt is not None else load_config)
-    if not (path.is_dir() if scene_gt is not None else path.is_file()):  # before the slow imports
-        raise FileNotFoundError(f"{path} does not exist: --scene-gt takes the output directory of lerftogo-sim-capture"
-                                if scene_gt is not None else f"{path} does not exist: --load-config takes the config.yml ns-train wrote")
-    if scene_gt is not None:
-        from grasping.ground_truth_scene import GroundTruthSceneConfig
-
-        return GroundTruthSceneConfig().setup(scene_gt)
-    from grasping.nerf_scene import NerfSceneConfig
-
-    return NerfSceneConfig().setup(load_config)
 
 
 def main(args: GraspViewerCliArgs, console: Optional[Console] = None, serve_forever: bool = True) -> int:
     """Load, serve and (with ``serve_forever``) block until Ctrl-C. Exit status 2 on bad input; a start
     query that finds nothing is reported like one from the page, and the app keeps serving."""
     console = console or Console(width=120)
+    from grasping.task_planner.cli import split_objects
+
     try:
         if args.query is not None:
             parse_object_part(args.query)  # fail before the slow loading
         with console.status("loading the scene"):
-            scene = load_scene(args.load_config, args.scene_gt)
+            scene = load_grasp_scene(args.load_config, args.scene_gt,
+                                     split_objects(args.objects) if args.objects else None)
         with console.status("building the scene point cloud"):
             cloud, _ = cached_scene_cloud(scene, args.viewer.grasp.cloud, console=console)
         viewer = args.viewer.setup(scene, cloud)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Dict, List, Optional, Protocol, Sequence, Tuple, runtime_checkable
 
 import numpy as np
@@ -26,7 +27,7 @@ from jaxtyping import Bool, Float
 from robot.hardware.camera import CameraIntrinsics
 
 __all__ = ["GraspScene", "MAX_DEPTH_SPREAD", "PointRelevancy", "RELEVANCY_EVEN", "SceneView", "VirtualCamera",
-           "relevancy_scale_search"]
+           "load_grasp_scene", "relevancy_scale_search"]
 
 RELEVANCY_EVEN = 0.5
 """LERF's relevancy where a phrase is no closer to an embedding than the canonical negatives are
@@ -203,3 +204,26 @@ def relevancy_scale_search(per_scale: Float[np.ndarray, "N S"], scales: Sequence
     found = search_over_scales(lambda i: table[:, i], scales, keep)
     return PointRelevancy(relevancy=found.relevancy.numpy().copy(), scale=found.scale, activation=found.activation,
                           per_scale_activation=found.per_scale_activation.numpy())
+
+
+def load_grasp_scene(load_config: Optional[Path], scene_gt: Optional[Path],
+                     object_names: Optional[Sequence[str]] = None) -> GraspScene:
+    """The scene behind exactly one of ``--load-config`` (a trained model's ``config.yml``) and ``--scene-gt`` (the
+    output directory of ``lerftogo-sim-capture``), for every command that queries one. ``object_names`` (what the
+    user lists with ``--objects``) tells a trained model's object extraction the scene's objects; a simulated
+    capture's ground truth has its manifest. Raises ValueError / FileNotFoundError with one sentence on bad input,
+    before the slow imports."""
+    if (load_config is None) == (scene_gt is None):
+        raise ValueError("pass exactly one of --load-config CONFIG.yml (a trained model) or --scene-gt DIR (a simulated capture)")
+    path = Path(scene_gt if scene_gt is not None else load_config)
+    if not (path.is_dir() if scene_gt is not None else path.is_file()):
+        raise FileNotFoundError(f"{path} does not exist: --scene-gt takes the output directory of lerftogo-sim-capture"
+                                if scene_gt is not None else f"{path} does not exist: --load-config takes the config.yml ns-train wrote")
+    if scene_gt is not None:
+        from grasping.ground_truth_scene import GroundTruthSceneConfig
+
+        return GroundTruthSceneConfig().setup(path)
+    from grasping.nerf_scene import NerfSceneConfig
+
+    names = None if object_names is None else tuple(object_names)
+    return NerfSceneConfig(object_names=names).setup(path)

@@ -26,7 +26,7 @@ from rich.console import Console
 from robot.hardware.grasp_row import make_grasps
 from robot.hardware.transforms import rotation_about
 from grasping.grasp_viewer import (CLOUD_NODE, GRASP_NODE_PREFIX, MASK_NODE, GraspViewerCliArgs, GraspViewerConfig,
-                                   _colormap, gripper_mesh, load_scene, main, rerank)
+                                   _colormap, gripper_mesh, main, rerank)
 from grasping.ranking import RankedGrasps, RankingConfig
 from robot.hardware.gripper import DEFAULT_GRIPPER
 
@@ -71,6 +71,8 @@ def test_rerank_follows_the_weights():
 
 
 def test_cli_input_errors_exit_2(tmp_path, capsys):
+    from grasping.scene import load_grasp_scene as load_scene
+
     with pytest.raises(ValueError, match="exactly one of --load-config"):
         load_scene(None, None)
     with pytest.raises(ValueError, match="exactly one of --load-config"):
