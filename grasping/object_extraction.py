@@ -114,6 +114,9 @@ class ObjectExtractionConfig:
     plan_fill: bool = True
     """Start the fill over the cloud also from the points of the seed's region in the top-down view (:func:`plan_fill`):
     a gap in a trained field's surface then does not cut an object in two."""
+    unclaimed_joins: bool = True
+    """Keep of what the thin-part completion joins only the pieces no other of the scene's objects claims
+    (:func:`own_pieces` with ``relevant=False``): a touching neighbour is not joined through the contact."""
 
 
 @dataclass
@@ -432,7 +435,7 @@ def plan_fill(fill: FloodFill, view: SceneView, pix: int, reference: Float[np.nd
 
 def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[np.ndarray, "E"], phrase: str,
                search: SeedSearch, radius: float, config: ObjectExtractionConfig,
-               max_points: int = 256) -> Int[np.ndarray, "A"]:
+               max_points: int = 256, relevant: bool = True) -> Int[np.ndarray, "A"]:
     """Of the cloud points ``extra`` that the fill from the seed did not reach (what only the top-down region reaches,
     :func:`plan_fill`, or the thin-part candidates nothing links to the mask, :mod:`grasping.thin_parts`), those in
     pieces (``radius``-connected components) that the phrase describes: the piece's mean relevancy, averaged over
@@ -449,10 +452,16 @@ def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[n
     Where the scene does not know its objects (a real capture) no piece joins: the first test alone does not tell two
     objects of one kind apart (on a cpu-fast Fragile NeRF the blue sunglasses, bridged from the pink ones, scored 0.73
     for "pink sunglasses", 0.83 for their own phrase), and with it alone the paper suite's NeRF re-query fell from
-    52 / 40 / 38 to 45 / 37 / 35 (neighbouring mugs, knives, spoons, lollipops merged)."""
+    52 / 40 / 38 to 45 / 37 / 35 (neighbouring mugs, knives, spoons, lollipops merged).
+
+    ``relevant=False`` drops the first test and keeps what the scene does not know (no object names: every piece):
+    the pieces no other object claims, for what the cloud links to the mask anyway (the thin-part completion's
+    joins), where a trained field reads a thin part of the object as table (an earhook 0.14) but a neighbour as
+    itself (on a cpu-fast Kitchen NeRF the completion joined the touching dust brush, 1 347 points, to the dish scrub
+    brush's 2 261, and the top grasp held the dust brush's handle)."""
     extra = np.asarray(extra, dtype=np.int64)
     if not len(extra) or not scene.object_names():
-        return extra[:0]
+        return extra if not relevant else extra[:0]
     labels = radius_components(np.asarray(points)[extra], radius)
     rivals = competing_phrases(phrase, scene.object_names())
     grid = np.asarray(config.scales or scene.query_scales, dtype=np.float64)
@@ -470,7 +479,7 @@ def own_pieces(scene: GraspScene, points: Float[np.ndarray, "K 3"], extra: Int[n
         part = slice(start, start + len(sample))
         start += len(sample)
         own = float(score[phrase][part].mean())
-        if own > RELEVANCY_EVEN and all(own >= float(score[r][part].mean()) for r in rivals):
+        if (own > RELEVANCY_EVEN or not relevant) and all(own >= float(score[r][part].mean()) for r in rivals):
             keep[pieces[c]] = True
     return extra[keep]
 
@@ -586,8 +595,12 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
             def describes(extra: np.ndarray) -> np.ndarray:
                 extra = extra[confirmed_points(points[extra], confirmed)]
                 return own_pieces(scene, points, extra, phrase, search, fill_cfg.radius, cfg)
+        unclaimed = None
+        if cfg.unclaimed_joins:
+            def unclaimed(joined: np.ndarray) -> np.ndarray:
+                return own_pieces(scene, points, joined, phrase, search, fill_cfg.radius, cfg, relevant=False)
         mask = cfg.thin_parts.setup().complete(points, colors, fill.features, fill_mask, reference, table,
-                                               competitors[n_table:][solid], fill_cfg.radius, describes)
+                                               competitors[n_table:][solid], fill_cfg.radius, describes, unclaimed)
         t_fill = time.perf_counter() - t1 - t_orbit
         results.append(ExtractedObject(
             phrase=phrase, points=points[mask], colors=colors[mask], dino=dino[mask], seed=seed, seed_relevancy=value,

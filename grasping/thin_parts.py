@@ -131,14 +131,18 @@ class ThinPartCompletion:
     def complete(self, points: Float[np.ndarray, "N 3"], colors: Float[np.ndarray, "N 3"],
                  features: Float[np.ndarray, "N K"], mask: Bool[np.ndarray, "N"], reference: Float[np.ndarray, "K"],
                  table: TableAppearance, others: Float[np.ndarray, "O K"], radius: float,
-                 describes: Optional[Callable[[Int[np.ndarray, "E"]], Int[np.ndarray, "A"]]] = None
+                 describes: Optional[Callable[[Int[np.ndarray, "E"]], Int[np.ndarray, "A"]]] = None,
+                 unclaimed: Optional[Callable[[Int[np.ndarray, "E"]], Int[np.ndarray, "A"]]] = None
                  ) -> Bool[np.ndarray, "N"]:
         """``mask`` with the non-table points joined to it within ``radius`` steps (never fewer points).
 
         ``features`` are the cloud's projected DINO (the fill's projection), ``reference`` the seed's, ``others`` the
         projected median DINO of the other objects the top-down view shows. ``describes`` (given the candidates that
         nothing joins to the mask, returns those the query describes: :func:`grasping.object_extraction.own_pieces`)
-        adds pieces the cloud does not link: a plug beyond a cable the views did not reconstruct."""
+        adds pieces the cloud does not link: a plug beyond a cable the views did not reconstruct. ``unclaimed`` (given
+        the points the completion joins, returns those no other object claims) vets what the cloud does link: a
+        neighbour that touches the object, whose DINO a trained field blurs into the seed's, is joined through the
+        contact otherwise."""
         mask = np.asarray(mask, dtype=bool)
         if not self.config.enabled or not mask.any() or len(points) < 2:
             return mask
@@ -155,6 +159,11 @@ class ThinPartCompletion:
         nodes = np.flatnonzero(mask | candidate)
         out = mask.copy()
         out[nodes[seeded_components(np.asarray(points)[nodes], np.flatnonzero(mask[nodes]), radius)]] = True
+        if unclaimed is not None:
+            joined = np.flatnonzero(out & ~mask)
+            if len(joined):
+                out[joined] = False
+                out[unclaimed(joined)] = True
         if describes is not None:
             apart = np.flatnonzero(candidate & ~out)
             if len(apart):

@@ -353,6 +353,12 @@ def test_a_bridged_piece_joins_only_where_the_phrase_describes_it():
     alone = own_pieces(_PhraseScene(scores, ["bread knife"]), points, np.arange(6), "bread knife", search, 0.01, cfg)
     assert alone.tolist() == [0, 1, 2, 3]
     assert own_pieces(_PhraseScene(scores, []), points, np.arange(0), "bread knife", search, 0.01, cfg).size == 0
+    # what the thin-part completion joined is vetted on the rivals alone (relevant=False): a piece read as table by the
+    # field (the third, -0.1) stays, a neighbour's goes, and with no known objects everything stays
+    kept = own_pieces(_PhraseScene(scores, list(scores)), points, np.arange(6), "bread knife", search, 0.01, cfg, relevant=False)
+    assert kept.tolist() == [0, 1, 4, 5]
+    assert own_pieces(_PhraseScene(scores, []), points, np.arange(6), "bread knife", search, 0.01, cfg,
+                      relevant=False).tolist() == list(range(6))
 
 
 class _HazeBand(_HazeOver):

@@ -87,6 +87,27 @@ def test_a_detached_piece_joins_only_where_the_query_describes_it():
     assert not refused[names == "cable"].any()
 
 
+def test_a_touching_neighbour_the_field_blurred_into_the_object_joins_only_unless_claimed():
+    """A trained field may render a touching neighbour's DINO like the seed's (a Kitchen NeRF's dust brush beside the
+    dish scrub brush): the cloud links it to the mask, so it joins, unless ``unclaimed`` (offered exactly what the
+    completion joined) says another object claims it. The strap stays either way."""
+    names, pts, rgb, dino, table = _scene()
+    dino[names == "neighbour"] = BODY_DINO + (dino[names == "neighbour"] - OTHER_DINO)
+    fill = names == "body"
+    complete = ThinPartCompletionConfig().setup().complete
+    blurred = complete(pts, rgb, dino, fill, BODY_DINO, table, OTHER_DINO[None], 0.01)
+    assert blurred[names == "neighbour"].mean() > 0.95 and blurred[names == "strap"].mean() > 0.95
+    offered = []
+
+    def unclaimed(joined):
+        offered.append(joined)
+        return joined[names[joined] != "neighbour"]
+
+    out = complete(pts, rgb, dino, fill, BODY_DINO, table, OTHER_DINO[None], 0.01, unclaimed=unclaimed)
+    assert not out[names == "neighbour"].any() and out[names == "strap"].mean() > 0.95 and out[fill].all()
+    assert np.array_equal(np.sort(offered[0]), np.flatnonzero(blurred & ~fill))
+
+
 def test_disabled_completion_returns_the_fill():
     names, fill, out = _complete(ThinPartCompletionConfig(enabled=False))
     assert np.array_equal(out, fill)
