@@ -26,7 +26,7 @@ import numpy as np
 from jaxtyping import Bool, Float
 from scipy.spatial import cKDTree
 
-from grasping.object_extraction import ExtractedObject, ObjectExtractionConfig, extract_objects
+from grasping.object_extraction import SAME_SURFACE_RADIUS, ExtractedObject, ObjectExtractionConfig, extract_objects
 from grasping.part_query import PartRelevancy, conditional_part_query
 from grasping.proposals import proposer_config
 from grasping.ranking import RankedGrasps, RankingConfig, rank_grasps
@@ -53,7 +53,7 @@ class GraspQueryConfig:
     planner: str = "antipodal"
     """Grasp proposer by name (``antipodal``, or ``graspnet`` where installed): :mod:`grasping.proposals`."""
     planner_options: Dict[str, Any] = field(default_factory=dict)
-    object_mask_radius: float = 0.004
+    object_mask_radius: float = SAME_SURFACE_RADIUS
     """Scene-cloud points within this distance (m) of an extracted object point are the object's."""
     ranking: RankingConfig = field(default_factory=RankingConfig)
     semantics: Semantics = "part"
@@ -159,7 +159,7 @@ def run_grasp_query(
                                 everything, None, None, joint, ranked, timings, proposal_cloud=cloud, proposal_mask=everything)
 
     extraction = cfg.extraction if scales is None else replace(cfg.extraction, scales=scales)
-    instances = timed("object_extraction", lambda: extract_objects(scene, object_phrase, extraction, confirmed=cloud.points))
+    instances = timed("object_extraction", lambda: extract_objects(scene, object_phrase, extraction, scene_cloud=cloud))
     obj = instances[0]
     for k, v in obj.timings.items():
         timings[f"extraction.{k}"] = v

@@ -34,7 +34,7 @@ import math
 import re
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import TYPE_CHECKING, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from jaxtyping import Bool, Float, Int
@@ -50,9 +50,16 @@ from grasping.scene import MAX_DEPTH_SPREAD, RELEVANCY_EVEN, GraspScene, PointRe
 from grasping.thin_parts import TableAppearance, ThinPartCompletionConfig
 from grasping.view_normals import view_normals
 
+if TYPE_CHECKING:
+    from grasping.scene_cloud import SceneCloud
+
 __all__ = ["ExtractedObject", "ObjectExtractionConfig", "ObjectNotFoundError", "SceneCloudCheck", "SeedSearch", "competing_phrases",
            "confirmed_pixels", "confirmed_points", "extract_objects", "log_scale_weights", "orbit_cameras", "own_pieces",
            "plan_fill", "seed_search", "single_depth", "top_down_camera"]
+
+
+SAME_SURFACE_RADIUS = 0.004
+"""Two clouds' points (the scene cloud's, an object-centric cloud's) this close (m) are one surface's."""
 
 
 class ObjectNotFoundError(RuntimeError):
@@ -95,6 +102,11 @@ class ObjectExtractionConfig:
     """Only orbit points within this distance (m) of the seed are kept for the fill: enough for a 30 cm object seeded
     near one end and what hangs off it (a power strip's cable and plug)."""
     voxel_size: float = 0.002
+    scene_cloud_points: bool = True
+    """Join to the object-centric cloud the scene cloud's points near the seed that no orbit point lies within
+    :data:`SAME_SURFACE_RADIUS` of (their DINO from :meth:`GraspScene.dino_at`): what the orbit views saw only at
+    grazing angles or not at all (a glass's stem-to-bowl junction, the far side of an object, the inside of a bowl)
+    the training views did, and the fill, the thin-part completion and the grasps' lift check then see one surface."""
     scales: Optional[Tuple[float, ...]] = None
     """Scales (m) the object query searches (None: the scene's own grid)."""
     flood_fill: FloodFillConfig = field(default_factory=FloodFillConfig)
@@ -377,12 +389,14 @@ def _seed_dino(dino: np.ndarray, fg: np.ndarray, pix: int) -> np.ndarray:
 
 
 def object_centric_cloud(scene: GraspScene, seed: np.ndarray, config: ObjectExtractionConfig,
-                         top_down: Optional[SceneView] = None):
+                         top_down: Optional[SceneView] = None, scene_cloud: Optional["SceneCloud"] = None):
     """Points, colours, DINO and normals seen by the orbit cameras (and the top-down view, when given) within
     ``object_crop_radius`` of ``seed``. The top-down view is where the seed was found: without it a seed
     on a part the side views cannot see (a brush's bristles under its back) has no cloud around it. Normals
     come from each view's own depth (:func:`grasping.view_normals.view_normals`); points without one get
-    zero normals. Pixels without a single depth (:data:`grasping.scene.MAX_DEPTH_SPREAD`) give no point."""
+    zero normals. Pixels without a single depth (:data:`grasping.scene.MAX_DEPTH_SPREAD`) give no point.
+    With ``scene_cloud`` (and ``config.scene_cloud_points``) its points within the crop that the views missed
+    join, with the scene cloud's colours and normals."""
     pts, cols, feats, nrms = [], [], [], []
     views = [scene.render(cam, with_dino=True) for cam in orbit_cameras(seed, config)] + ([top_down] if top_down is not None else [])
     for view in views:
@@ -401,6 +415,17 @@ def object_centric_cloud(scene: GraspScene, seed: np.ndarray, config: ObjectExtr
         colors, dino, normals, points = merged[:, :3], merged[:, 3:3 + c], merged[:, 3 + c:], p
         length = np.linalg.norm(normals, axis=1, keepdims=True)
         normals = np.where(length > 1e-6, normals / np.maximum(length, 1e-12), 0.0)
+    if scene_cloud is not None and config.scene_cloud_points and len(scene_cloud):
+        extra = np.flatnonzero(np.linalg.norm(scene_cloud.points - seed, axis=1) <= config.object_crop_radius)
+        if len(points) and len(extra):
+            d, _ = cKDTree(points).query(scene_cloud.points[extra], distance_upper_bound=SAME_SURFACE_RADIUS)
+            extra = extra[~np.isfinite(d)]
+        if len(extra):
+            more = scene_cloud.points[extra]
+            points = np.concatenate([points, more])
+            colors = np.concatenate([colors, np.asarray(scene_cloud.colors[extra], dtype=colors.dtype)])
+            dino = np.concatenate([dino, np.asarray(scene.dino_at(more), dtype=dino.dtype)])
+            normals = np.concatenate([normals, scene_cloud.normals[extra]])
     return points, colors.astype(np.float32), dino.astype(np.float32), normals
 
 
@@ -534,9 +559,12 @@ def confirmed_points(points: Float[np.ndarray, "N 3"],
 
 
 def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtractionConfig] = None,
-                    confirmed: Union[SceneCloudCheck, Float[np.ndarray, "M 3"], None] = None) -> List[ExtractedObject]:
+                    confirmed: Union[SceneCloudCheck, Float[np.ndarray, "M 3"], None] = None,
+                    scene_cloud: Optional["SceneCloud"] = None) -> List[ExtractedObject]:
     """The instance(s) of ``phrase`` in ``scene``, best first (one unless ``config.all_instances``). With
-    ``confirmed`` (the scene cloud's points) only pixels that it confirms may seed (:func:`confirmed_pixels`)."""
+    ``confirmed`` (the scene cloud's points) only pixels that it confirms may seed (:func:`confirmed_pixels`);
+    ``scene_cloud`` (the whole scene cloud; its points are ``confirmed`` when that is not given) also completes
+    the object-centric cloud (``config.scene_cloud_points``)."""
     cfg = config or ObjectExtractionConfig()
     if not phrase or not phrase.strip():
         raise ValueError("the object phrase is empty")
@@ -552,6 +580,8 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
     if not seedable.any():
         raise ObjectNotFoundError(f"no foreground pixel of the top-down view of {scene.name!r} has a single depth "
                                   f"(every one spreads its ray's weight over more than {MAX_DEPTH_SPREAD * 100:.0f} cm)")
+    if confirmed is None and scene_cloud is not None:
+        confirmed = scene_cloud.points
     confirmed = SceneCloudCheck.of(confirmed)  # one KD-tree over the scene cloud for every check below
     seedable = confirmed_pixels(view, seedable, confirmed)
     search = seed_search(scene, view.points[seedable], phrase, cfg)
@@ -562,7 +592,7 @@ def extract_objects(scene: GraspScene, phrase: str, config: Optional[ObjectExtra
     for rank, (pix, value) in enumerate(_instance_seeds(np.where(seedable, rel_img, -np.inf), fg, cfg)):
         t1 = time.perf_counter()
         seed = view.points.reshape(-1, 3)[pix].copy()
-        points, colors, dino, normals = object_centric_cloud(scene, seed, cfg, top_down=view)
+        points, colors, dino, normals = object_centric_cloud(scene, seed, cfg, top_down=view, scene_cloud=scene_cloud)
         if len(points) == 0:
             raise ObjectNotFoundError(f"the orbit views around the seed {seed.round(3).tolist()} for {phrase!r} saw nothing")
         t_orbit = time.perf_counter() - t1

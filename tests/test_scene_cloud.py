@@ -246,6 +246,42 @@ def test_pixels_without_a_single_depth_give_no_point_in_either_cloud():
     assert (_surface_distance(points) > 0.005).sum() == 0
 
 
+class BoxWithDino(BoxOnTable):
+    """The box scene with DINO: the rendered views' is zero, the field's at points (``dino_at``) one."""
+
+    def render(self, camera: VirtualCamera, phrases=(), with_dino: bool = True) -> SceneView:
+        view = super().render(camera, phrases, with_dino)
+        return replace(view, dino=np.zeros(view.valid.shape + (4,), np.float32) if with_dino else None)
+
+    def dino_at(self, points: np.ndarray) -> np.ndarray:
+        return np.ones((len(points), 4), np.float32)
+
+
+def test_the_scene_cloud_completes_the_object_centric_cloud_where_the_orbit_views_saw_nothing():
+    """The orbit views look from the robot's side (-x): the box's far face (x = +4 cm) only the training views saw.
+    Its scene-cloud points join the object-centric cloud with the scene cloud's normals and the field's DINO; a
+    scene-cloud point on a surface the views did see adds nothing."""
+    from grasping.object_extraction import SAME_SURFACE_RADIUS, ObjectExtractionConfig, object_centric_cloud
+
+    scene = BoxWithDino()
+    cloud = cloud_from_views(scene, render_cloud_views(scene), SceneCloudConfig(min_confirming_views=0))
+    seed = np.array([0.0, 0.0, 0.12])
+    cfg = ObjectExtractionConfig()
+    far = lambda p: (np.abs(p[:, 0] - BOX_HI[0]) < 0.003) & (np.abs(p[:, 1]) < 0.035) & (p[:, 2] > 0.01) & (p[:, 2] < 0.11)  # noqa: E731
+    alone, _, alone_dino, _ = object_centric_cloud(scene, seed, cfg)
+    points, _, dino, normals = object_centric_cloud(scene, seed, cfg, scene_cloud=cloud)
+    assert far(cloud.points).sum() > 50
+    assert far(alone).sum() == 0
+    assert far(points).sum() >= 0.9 * far(cloud.points).sum()
+    added = np.arange(len(alone), len(points))
+    assert len(added) and np.all(dino[added] == 1.0) and np.all(alone_dino == 0.0)
+    assert np.all(normals[added][far(points[added]), 0] > 0.9)  # the scene cloud's normals, facing +x
+    from scipy.spatial import cKDTree
+    assert cKDTree(alone).query(points[added])[0].min() > SAME_SURFACE_RADIUS
+    off, _, _, _ = object_centric_cloud(scene, seed, replace(cfg, scene_cloud_points=False), scene_cloud=cloud)
+    assert len(off) == len(alone)
+
+
 class CollapsedBoxOnTable(BoxOnTable):
     """The box scene as a collapsed training renders it: every ray stops 1 mm in front of its camera."""
 
